@@ -1,0 +1,181 @@
+r"""Unnormalised target densities :math:`\log\tilde p(z)` for S samples per task, with gradients.
+
+SEMTRUX needs, for points ``z [S, B, d]``, the per-sample-per-task values
+:math:`\log\tilde p(z_{sb}) = \log p(x_b \mid z_{sb}) + \log p(z_{sb})` and :math:`\nabla_z\log\tilde p`.
+Two sources are supported:
+
+* :class:`CallableTarget` wraps ``fn(z [S, B, d]) -> log p̃ [S, B]`` (a model's fast path that, for
+  example, reuses an encoder output across calls); the gradient comes from autograd.
+* :class:`PyroModelTarget` evaluates a Pyro model through effect handlers: the latent site is
+  conditioned on ``z`` inside an outer ``pyro.plate`` of size S at ``sample_dim`` (default -2; the model's
+  task plate must be at dim -1), the model runs **once** vectorised over all S samples, and the trace's
+  log-probabilities are reduced to ``[S, B]``.
+
+Reduction of site log-probabilities (:func:`reduce_to_samples_tasks`): a site's ``log_prob`` (already
+scaled and masked by Pyro) is broadcast to have the sample dim and the task dim, every other dim (nested
+plates, or ``to_event`` leftovers) is summed, and the result is broadcast to ``[S, B]``. Consequently a
+site inside the task plate that does not depend on ``z`` (shape ``[B]``) counts once per sample and task;
+a global site outside the task plate (shape ``[]`` or ``[S, 1]``) is added to **every** task. Such
+constants do not change :math:`\nabla_z` and cancel in the per-task weight softmax, so SEMTRUX is
+unaffected; they do shift the reported per-task ELBO. Latent sites other than the target site are drawn
+from their priors by the trace and are *excluded* from :math:`\log\tilde p` (they are not part of the
+density over ``z``); observed sites, ``pyro.factor`` sites and ``pyro.deterministic`` sites are included.
+
+Gradients are taken with ``torch.autograd.grad(log_p.sum(), z)`` only: no model parameter accumulates
+``.grad``. ``z`` is cast to the model's dtype at the boundary; results are returned in float64.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import pyro
+import pyro.poutine as poutine
+import torch
+from torch import Tensor
+
+__all__ = [
+    "CallableTarget",
+    "PyroModelTarget",
+    "SiteInfo",
+    "TargetDensity",
+    "inspect_site",
+    "reduce_to_samples_tasks",
+]
+
+
+@runtime_checkable
+class TargetDensity(Protocol):
+    """Anything that maps ``z [S, B, d]`` (float64) to ``(log p̃ [S, B], ∇ log p̃ [S, B, d])`` (float64)."""
+
+    num_evals: int
+
+    def log_density_and_grad(self, z: Tensor) -> tuple[Tensor, Tensor]: ...
+
+
+@dataclass(frozen=True)
+class SiteInfo:
+    """What a prototype trace says about the latent site: task plate, sizes and dtype."""
+
+    site: str
+    plate_name: str
+    plate_dim: int
+    num_tasks: int
+    dim: int
+    dtype: torch.dtype
+    max_plate_nesting: int
+
+
+def inspect_site(model: Callable[..., Any], args: tuple, kwargs: dict, site: str) -> SiteInfo:
+    """Run the model once (blocked, no gradient) and check that ``site`` is a vector per task.
+
+    Raises:
+        KeyError: the model has no sample site called ``site``.
+        ValueError: the site is observed, is not ``event_shape [d]`` with ``batch_shape [B]``, or is not
+            inside a plate at dim -1.
+    """
+    with torch.no_grad(), poutine.block():
+        tr = poutine.trace(model).get_trace(*args, **kwargs)
+    samples = [n for n, s in tr.nodes.items() if s["type"] == "sample"]
+    if site not in tr.nodes or tr.nodes[site]["type"] != "sample":
+        raise KeyError(f"the model has no sample site named {site!r}; its sample sites are {samples}")
+    node = tr.nodes[site]
+    if node["is_observed"]:
+        raise ValueError(f"site {site!r} is observed in the model; the guide needs a latent site")
+    fn = node["fn"]
+    event, batch = tuple(fn.event_shape), tuple(fn.batch_shape)
+    if len(event) != 1 or len(batch) != 1:
+        raise ValueError(
+            f"site {site!r} must be a vector per task: event_shape [d] under a task plate with batch_shape "
+            f"[B] (e.g. Normal(0, 1).expand([d]).to_event(1) inside pyro.plate('tasks', B)); got "
+            f"event_shape {list(event)}, batch_shape {list(batch)}"
+        )
+    plates = [f for f in node["cond_indep_stack"] if f.vectorized and f.dim == -1]
+    if not plates:
+        raise ValueError(f"site {site!r} must lie inside a task plate at dim -1 (pyro.plate(..., dim=-1))")
+    plate = plates[0]
+    if plate.size != batch[0]:
+        raise ValueError(f"site {site!r} has batch size {batch[0]} but its plate {plate.name!r} has {plate.size}")
+    nesting = max(
+        [-f.dim for s in tr.nodes.values() if s["type"] == "sample" for f in s["cond_indep_stack"] if f.vectorized]
+        + [1]
+    )
+    return SiteInfo(site, plate.name, plate.dim, plate.size, event[0], node["value"].dtype, nesting)
+
+
+def reduce_to_samples_tasks(log_prob: Tensor, S: int, B: int, sample_dim: int = -2) -> Tensor:
+    """Reduce a site's log-probability to ``[S, B]`` (see the module docstring for the rule)."""
+    lp = log_prob
+    while lp.dim() < -sample_dim:
+        lp = lp.unsqueeze(0)
+    if lp.shape[-1] not in (1, B) or lp.shape[sample_dim] not in (1, S):
+        raise ValueError(
+            f"cannot reduce a log_prob of shape {list(log_prob.shape)} to [samples={S}, tasks={B}]: the task "
+            f"plate must be at dim -1 and the sample plate at dim {sample_dim}"
+        )
+    lp = lp.movedim(sample_dim, -2)
+    lp = lp.sum(dim=tuple(range(lp.dim() - 2))) if lp.dim() > 2 else lp
+    return lp.expand(S, B)
+
+
+class CallableTarget:
+    """Wrap ``fn(z [S, B, d]) -> log p̃ [S, B]``; ``dtype`` is the dtype ``fn`` computes in."""
+
+    def __init__(self, fn: Callable[[Tensor], Tensor], dtype: torch.dtype = torch.float64) -> None:
+        self.fn = fn
+        self.dtype = dtype
+        self.num_evals = 0
+
+    def log_density(self, z: Tensor) -> Tensor:
+        return self.fn(z)
+
+    def log_density_and_grad(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        S, B, _ = z.shape
+        zm = z.detach().to(self.dtype).requires_grad_(True)
+        with torch.enable_grad():
+            logp = self.log_density(zm)
+            if tuple(logp.shape) != (S, B):
+                raise ValueError(f"target must return log p̃ of shape [S={S}, B={B}], got {list(logp.shape)}")
+            (grad,) = torch.autograd.grad(logp.sum(), zm)
+        self.num_evals += S * B
+        return logp.detach().to(torch.float64), grad.to(torch.float64)
+
+
+class PyroModelTarget(CallableTarget):
+    """``log p̃`` of a Pyro model's site, evaluated with ``condition`` + ``trace`` under a sample plate."""
+
+    def __init__(
+        self,
+        model: Callable[..., Any],
+        args: tuple = (),
+        kwargs: dict | None = None,
+        site: str = "z",
+        sample_dim: int = -2,
+        info: SiteInfo | None = None,
+    ) -> None:
+        self.model = model
+        self.args = tuple(args)
+        self.kwargs = dict(kwargs or {})
+        self.site = site
+        self.sample_dim = sample_dim
+        self.info = info if info is not None else inspect_site(model, self.args, self.kwargs, site)
+        super().__init__(self.log_density, self.info.dtype)
+
+    def log_density(self, z: Tensor) -> Tensor:  # type: ignore[override]
+        S, B, _ = z.shape
+        if B != self.info.num_tasks:
+            raise ValueError(
+                f"{B} task rows given but the model's plate {self.info.plate_name!r} has size {self.info.num_tasks}"
+            )
+        with poutine.block(), pyro.plate("_semtrux_samples", S, dim=self.sample_dim):
+            conditioned = poutine.condition(self.model, data={self.site: z})
+            tr = poutine.trace(conditioned).get_trace(*self.args, **self.kwargs)
+        tr.compute_log_prob()
+        total = z.new_zeros(S, B)
+        for name, node in tr.nodes.items():
+            if node["type"] != "sample" or (name != self.site and not node["is_observed"]):
+                continue
+            total = total + reduce_to_samples_tasks(node["log_prob"], S, B, self.sample_dim)
+        return total

@@ -1,0 +1,295 @@
+"""Scene state -> graph tensors (SPEC §3).
+
+Nodes are the mesh nodes followed by the kinematic nodes (plate: disk collider; tissue: gripper). Node
+features: one-hot node type and the kinematic velocity (zero on mesh nodes). Edge families, each with its
+own one-hot type, built only if the scene has them:
+
+* ``mesh``: mesh–mesh, both directions; features are the mesh-space (rest frame) relative position
+  ``x_dst - x_src`` and its norm;
+* ``collider``: collider–collider along the collider's own triangles (plate disk);
+* ``to_mesh`` / ``from_mesh``: kinematic node -> mesh node and back, for pairs closer than a radius
+  (0.3 plate, 0.2 tissue, normalised coordinates) at the graph's frame, at most ``max_neighbors`` mesh nodes
+  per kinematic node (the nearest).
+
+Kinematic edges have no mesh space; their relative-position slot holds the world-space relative position.
+Option ``world_edges``: append the world-space relative position and its norm to every edge.
+
+A batch of graphs is one big graph with offset node indices (:func:`batch_graphs`); ``node_ptr`` and
+``batch`` map nodes back to graphs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ltsgns_pyro.scenes.trajectory import Trajectory
+
+NODE_TYPES = ("mesh", "collider")
+EDGE_TYPES = ("mesh", "collider", "to_mesh", "from_mesh")
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """Which element types a task's graphs contain, and how they are connected (SPEC §3).
+
+    Feature widths depend only on the spec, so every graph of a task has the same layout.
+    """
+
+    dim: int
+    has_collider: bool = True
+    collider_edges: bool = True
+    radius: float = 0.3
+    max_neighbors: int = 100
+    world_edges: bool = False
+
+    @classmethod
+    def for_task(cls, task: str, dim: int, world_edges: bool = False) -> GraphSpec:
+        """The paper's settings: plate (disk with its own edges, radius 0.3), tissue (gripper, radius 0.2)."""
+        if task == "plate":
+            return cls(dim=dim, has_collider=True, collider_edges=True, radius=0.3, world_edges=world_edges)
+        if task == "tissue":
+            return cls(dim=dim, has_collider=True, collider_edges=False, radius=0.2, world_edges=world_edges)
+        raise ValueError(f"GraphSpec.for_task: unknown task {task!r}")
+
+    @property
+    def node_types(self) -> tuple[str, ...]:
+        return NODE_TYPES if self.has_collider else NODE_TYPES[:1]
+
+    @property
+    def edge_types(self) -> tuple[str, ...]:
+        if not self.has_collider:
+            return ("mesh",)
+        return EDGE_TYPES if self.collider_edges else ("mesh", "to_mesh", "from_mesh")
+
+    @property
+    def node_dim(self) -> int:
+        return len(self.node_types) + (self.dim if self.has_collider else 0)
+
+    @property
+    def edge_dim(self) -> int:
+        return len(self.edge_types) + (self.dim + 1) * (2 if self.world_edges else 1)
+
+
+@dataclass
+class Graph:
+    """Graph tensors (one graph or a batch of graphs concatenated with index offsets).
+
+    Attributes:
+        node_features: ``[N, spec.node_dim]``.
+        edge_index: ``[2, E]`` long, row 0 source, row 1 destination.
+        edge_features: ``[E, spec.edge_dim]``.
+        node_type: ``[N]`` long, index into ``spec.node_types``.
+        node_ptr: ``[G+1]`` long, nodes of graph g are ``node_ptr[g]:node_ptr[g+1]``.
+        num_mesh_nodes: ``[G]`` long, the first ``num_mesh_nodes[g]`` nodes of each graph are mesh nodes.
+    """
+
+    node_features: torch.Tensor
+    edge_index: torch.Tensor
+    edge_features: torch.Tensor
+    node_type: torch.Tensor
+    node_ptr: torch.Tensor
+    num_mesh_nodes: torch.Tensor
+
+    @property
+    def num_graphs(self) -> int:
+        return int(self.node_ptr.numel()) - 1
+
+    @property
+    def mesh_mask(self) -> torch.Tensor:
+        """``[N]`` bool, True on mesh nodes."""
+        return self.node_type == 0
+
+    @property
+    def batch(self) -> torch.Tensor:
+        """``[N]`` long, graph id of every node."""
+        counts = self.node_ptr[1:] - self.node_ptr[:-1]
+        return torch.repeat_interleave(torch.arange(self.num_graphs, device=counts.device), counts)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Graph:
+        """Move to a device; float tensors optionally to ``dtype``."""
+        f = dict(device=device, dtype=dtype)
+        return Graph(
+            self.node_features.to(**f),
+            self.edge_index.to(device),
+            self.edge_features.to(**f),
+            self.node_type.to(device),
+            self.node_ptr.to(device),
+            self.num_mesh_nodes.to(device),
+        )
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges ``[E, 2]`` (``i < j``) of triangles ``[F, 3]``."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def _edge_features(rel: torch.Tensor, type_id: int, spec: GraphSpec, world: torch.Tensor | None) -> torch.Tensor:
+    onehot = torch.zeros(rel.shape[0], len(spec.edge_types), dtype=rel.dtype)
+    onehot[:, type_id] = 1.0
+    parts = [onehot, rel, rel.norm(dim=1, keepdim=True)]
+    if spec.world_edges:
+        parts += [world, world.norm(dim=1, keepdim=True)]
+    return torch.cat(parts, dim=1)
+
+
+def build_graph(
+    spec: GraphSpec,
+    mesh_rest: np.ndarray | torch.Tensor,
+    mesh_now: np.ndarray | torch.Tensor,
+    edges: np.ndarray | torch.Tensor,
+    collider_now: np.ndarray | torch.Tensor | None = None,
+    collider_vel: np.ndarray | torch.Tensor | None = None,
+    collider_faces: np.ndarray | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Graph:
+    """One graph at a frame (SPEC §3). Positions in normalised coordinates.
+
+    Args:
+        mesh_rest: ``[N, D]`` rest (frame-0) mesh positions: mesh-space edge features.
+        mesh_now: ``[N, D]`` mesh positions at the graph's frame (world-space and radius edges).
+        edges: ``[E, 2]`` undirected mesh edges.
+        collider_now, collider_vel: ``[M, D]`` kinematic positions and per-frame velocity at the frame.
+        collider_faces: triangles over the collider nodes (for collider–collider edges).
+    """
+    t = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
+    rest, now = t(mesh_rest), t(mesh_now)
+    if rest.shape != now.shape or rest.ndim != 2 or rest.shape[1] != spec.dim:
+        raise ValueError(
+            f"build_graph: mesh_rest {tuple(rest.shape)} and mesh_now {tuple(now.shape)} must both be [N, {spec.dim}]"
+        )
+    if not (torch.isfinite(rest).all() and torch.isfinite(now).all()):
+        raise ValueError("build_graph: mesh positions contain NaN or Inf")
+    n = rest.shape[0]
+    e = torch.as_tensor(np.asarray(edges), dtype=torch.long)
+    if e.numel() and (e.min() < 0 or e.max() >= n):
+        raise ValueError(f"build_graph: edges index nodes outside [0, {n})")
+    src = torch.cat([e[:, 0], e[:, 1]])
+    dst = torch.cat([e[:, 1], e[:, 0]])
+    index = [torch.stack([src, dst])]
+    feats = [_edge_features(rest[dst] - rest[src], 0, spec, now[dst] - now[src])]
+    node_type = torch.zeros(n, dtype=torch.long)
+    vel = torch.zeros(n, spec.dim, dtype=torch.float64)
+    if spec.has_collider:
+        if collider_now is None or collider_vel is None:
+            raise ValueError("build_graph: the spec has a collider but no collider positions/velocity were given")
+        c, cv = t(collider_now), t(collider_vel)
+        if c.ndim != 2 or c.shape[1] != spec.dim or cv.shape != c.shape:
+            raise ValueError(f"build_graph: collider positions/velocity must be [M, {spec.dim}], got {tuple(c.shape)}")
+        if not (torch.isfinite(c).all() and torch.isfinite(cv).all()):
+            raise ValueError("build_graph: collider positions contain NaN or Inf")
+        m = c.shape[0]
+        types = spec.edge_types
+        if spec.collider_edges and collider_faces is not None and len(collider_faces):
+            ce = torch.as_tensor(unique_edges(np.asarray(collider_faces)), dtype=torch.long)
+            cs, cd = torch.cat([ce[:, 0], ce[:, 1]]), torch.cat([ce[:, 1], ce[:, 0]])
+            rel = c[cd] - c[cs]
+            index.append(torch.stack([cs, cd]) + n)
+            feats.append(_edge_features(rel, types.index("collider"), spec, rel))
+        # kinematic <-> mesh by radius, at most max_neighbors nearest mesh nodes per kinematic node
+        d = torch.cdist(c, now)
+        k = min(spec.max_neighbors, n)
+        dist, nearest = d.topk(k, dim=1, largest=False)
+        keep = dist < spec.radius
+        ci = torch.arange(m).unsqueeze(1).expand(m, k)[keep]
+        mi = nearest[keep]
+        rel = now[mi] - c[ci]
+        index.append(torch.stack([ci + n, mi]))
+        feats.append(_edge_features(rel, types.index("to_mesh"), spec, rel))
+        index.append(torch.stack([mi, ci + n]))
+        feats.append(_edge_features(-rel, types.index("from_mesh"), spec, -rel))
+        node_type = torch.cat([node_type, torch.ones(m, dtype=torch.long)])
+        vel = torch.cat([vel, cv])
+    onehot = torch.nn.functional.one_hot(node_type, len(spec.node_types)).to(torch.float64)
+    node_features = torch.cat([onehot, vel], 1) if spec.has_collider else onehot
+    return Graph(
+        node_features=node_features.to(dtype),
+        edge_index=torch.cat(index, 1),
+        edge_features=torch.cat(feats, 0).to(dtype),
+        node_type=node_type,
+        node_ptr=torch.tensor([0, node_type.numel()]),
+        num_mesh_nodes=torch.tensor([n]),
+    )
+
+
+def batch_graphs(graphs: Sequence[Graph]) -> Graph:
+    """Concatenate graphs into one, offsetting node indices."""
+    if not graphs:
+        raise ValueError("batch_graphs: no graphs given")
+    sizes = torch.tensor([g.node_type.numel() for g in graphs])
+    offsets = torch.cat([torch.zeros(1, dtype=torch.long), sizes.cumsum(0)])
+    return Graph(
+        node_features=torch.cat([g.node_features for g in graphs]),
+        edge_index=torch.cat([g.edge_index + o for g, o in zip(graphs, offsets[:-1], strict=True)], 1),
+        edge_features=torch.cat([g.edge_features for g in graphs]),
+        node_type=torch.cat([g.node_type for g in graphs]),
+        node_ptr=offsets,
+        num_mesh_nodes=torch.cat([g.num_mesh_nodes for g in graphs]),
+    )
+
+
+def unbatch_graphs(graph: Graph) -> list[Graph]:
+    """Split a batched graph back into its graphs (inverse of :func:`batch_graphs`)."""
+    out = []
+    src_graph = graph.batch[graph.edge_index[0]]
+    for g in range(graph.num_graphs):
+        a, b = int(graph.node_ptr[g]), int(graph.node_ptr[g + 1])
+        sel = src_graph == g
+        out.append(
+            Graph(
+                node_features=graph.node_features[a:b],
+                edge_index=graph.edge_index[:, sel] - a,
+                edge_features=graph.edge_features[sel],
+                node_type=graph.node_type[a:b],
+                node_ptr=torch.tensor([0, b - a]),
+                num_mesh_nodes=graph.num_mesh_nodes[g : g + 1],
+            )
+        )
+    return out
+
+
+def mesh_node_index(graph: Graph) -> torch.Tensor:
+    """``[G, N_mesh]`` indices of the mesh nodes of every graph (all graphs must have equal mesh size)."""
+    n = graph.num_mesh_nodes
+    if (n != n[0]).any():
+        raise ValueError(f"mesh_node_index: graphs have different mesh node counts {n.unique().tolist()}")
+    return graph.node_ptr[:-1].unsqueeze(1) + torch.arange(int(n[0]), device=n.device)
+
+
+class AnchorGraphBuilder:
+    """Builds the anchor graph of a trajectory at a frame (SPEC §3); the factory ``TaskSet`` is given.
+
+    The kinematic velocity node feature is the per-frame displacement times ``T`` (velocity per unit
+    trajectory time, so its scale does not depend on the number of recorded steps).
+    """
+
+    def __init__(self, spec: GraphSpec) -> None:
+        self.spec = spec
+
+    @classmethod
+    def for_task(cls, task: str, dim: int, world_edges: bool = False) -> AnchorGraphBuilder:
+        return cls(GraphSpec.for_task(task, dim, world_edges=world_edges))
+
+    def __call__(self, traj: Trajectory, anchor: int, dtype: torch.dtype = torch.float32) -> Graph:
+        if not 0 <= anchor <= traj.num_steps:
+            raise ValueError(f"AnchorGraphBuilder: anchor {anchor} outside [0, {traj.num_steps}]")
+        nxt = min(anchor + 1, traj.num_steps)
+        vel = (traj.collider_pos[nxt] - traj.collider_pos[nxt - 1]) * traj.num_steps
+        has = self.spec.has_collider
+        return build_graph(
+            self.spec,
+            traj.mesh_pos[0],
+            traj.mesh_pos[anchor],
+            traj.edges,
+            traj.collider_pos[anchor] if has else None,
+            vel if has else None,
+            traj.collider_faces,
+            dtype=dtype,
+        )
+
+    def batch(self, graphs: Sequence[Graph]) -> Graph:
+        return batch_graphs(graphs)

@@ -1,0 +1,175 @@
+"""ProDMP: probabilistic dynamic movement primitives in closed form (SPEC §4; Li et al. 2023).
+
+Implemented from the maths below (not from mp_pytorch).
+
+**Dynamical system** (scaled time ``s = t / tau``, primes are d/ds)::
+
+    y'' = alpha * (beta * (g - y) - y') + f(s),     beta = alpha / 4   (critically damped)
+    f(s) = c * x(s) * sum_i w_i * phi_hat_i(s),     x(s) = exp(-alpha_x * s)
+
+with ``c = forcing_scale`` (default ``alpha * beta = alpha**2 / 4``: the forcing then acts as a moving
+offset of the attractor, ``y'' = alpha*beta*(g + x*sum w phi_hat - y) - alpha*y'``, so weights are in
+position units like the goal; pass ``forcing_scale=1`` for the bare ``x * sum w phi_hat`` convention).
+``phi_hat_i = phi_i / sum_j phi_j`` are normalised Gaussian RBFs ``phi_i = exp(-(s - c_i)^2 / (2 h^2))``
+with centres ``c_i`` evenly spaced on ``s in [0, 1]`` (i.e. ``t in [0, tau]``) and width ``h`` = centre
+spacing * ``bandwidth_factor``.
+
+**Closed form** (double root ``-alpha/2``, homogeneous solutions ``e^{-alpha s/2}``, ``s e^{-alpha s/2}``)::
+
+    y(s) = xi1(s) y_b + xi2(s) y'_b + sum_i w_i Phi_i(s) + (1 - xi1(s)) g
+    xi1(s) = (1 + alpha s / 2) e^{-alpha s / 2},   xi2(s) = s e^{-alpha s / 2}
+    Phi_i(s) = int_0^s k(s - sigma) c x(sigma) phi_hat_i(sigma) d sigma,   k(u) = u e^{-alpha u / 2}
+
+``1 - xi1`` is the goal basis. ``Phi`` is the convolution with the impulse response ``k`` (only decaying
+exponentials, so no ``e^{+alpha s/2}`` overflow). With ``relative_goal`` the goal is an offset,
+``g_abs = y_b + g``, giving ``y = y_b + (1 - xi1) g + xi2 y'_b + Phi w``. ``y'_b = tau * dy0`` where ``dy0``
+is the initial velocity in trajectory time units (default 0).
+
+``Phi`` is precomputed once in float64 on a dense grid ``s in [0, duration / tau_min]`` (trapezoidal
+quadrature of the convolution by FFT) and queried by linear interpolation; ``xi1``/``xi2`` are analytic.
+Queries with ``s`` beyond the grid (``tau < tau_min``) are clamped to its end.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class ProDMP(nn.Module):
+    """Closed-form ProDMP with a precomputed float64 weight basis (SPEC §4).
+
+    Args:
+        num_basis: number of RBF weights W (10).
+        alpha: spring constant alpha (25); ``beta = alpha / 4``.
+        alpha_phase: phase decay alpha_x (2).
+        duration: time of the last trajectory step, trajectory times lie in ``[0, duration]``.
+        num_grid: number of float64 grid points of the precomputed basis on ``[0, duration / tau_min]``.
+        relative_goal: goal is an offset added to ``y_b``.
+        auto_scale: divide each weight-basis column by its maximum magnitude on the grid, so that the
+            network's weights act on columns of unit peak (equivalent to forcing weights
+            ``w_i * weight_scale[i]`` in the ODE; ``weight_scale`` buffer holds ``1 / max|Phi_i|``).
+        tau_min: smallest tau the grid must cover (0.3, the lower end of ``0.3 + 3 sigmoid(o)``).
+        forcing_scale: constant ``c`` in ``f = c x sum w phi_hat``; ``None`` means ``alpha * beta``.
+        bandwidth_factor: RBF width = centre spacing * this factor.
+    """
+
+    def __init__(
+        self, num_basis: int = 10, alpha: float = 25.0, alpha_phase: float = 2.0, duration: float = 1.0,
+        num_grid: int = 32769, relative_goal: bool = True, auto_scale: bool = False, tau_min: float = 0.3,
+        forcing_scale: float | None = None, bandwidth_factor: float = 1.0,
+    ) -> None:
+        super().__init__()
+        if num_basis < 1 or num_grid < 2 or duration <= 0 or tau_min <= 0:
+            raise ValueError("need num_basis >= 1, num_grid >= 2, duration > 0, tau_min > 0")
+        self.num_basis, self.alpha, self.alpha_phase = num_basis, float(alpha), float(alpha_phase)
+        self.beta = self.alpha / 4.0
+        self.duration, self.tau_min = float(duration), float(tau_min)
+        self.relative_goal, self.auto_scale = relative_goal, auto_scale
+        self.forcing_scale = self.alpha * self.beta if forcing_scale is None else float(forcing_scale)
+        self.s_max = self.duration / self.tau_min
+        self.grid_step = self.s_max / (num_grid - 1)
+        spacing = 1.0 / (num_basis - 1) if num_basis > 1 else 1.0
+        self.rbf_width = spacing * bandwidth_factor
+        self.register_buffer("centers", torch.linspace(0.0, 1.0, num_basis, dtype=torch.float64))
+        grid = self._precompute(num_grid)  # [G, W] float64
+        scale = 1.0 / grid.abs().amax(0).clamp_min(1e-300) if auto_scale else torch.ones(num_basis).double()
+        self.register_buffer("weight_scale", scale)
+        self.register_buffer("phi_grid", grid * scale)
+
+    # --- definition of the ODE's forcing term ------------------------------------------------------
+    def normalized_rbf(self, s: torch.Tensor) -> torch.Tensor:
+        """``phi_hat_i(s) = phi_i / sum_j phi_j`` -> ``[..., W]`` (softmax of log-RBFs: no 0/0 far out)."""
+        c = self.centers.to(s.dtype)
+        return torch.softmax(-0.5 * ((s.unsqueeze(-1) - c) / self.rbf_width) ** 2, dim=-1)
+
+    def forcing_basis(self, s: torch.Tensor) -> torch.Tensor:
+        """``c * x(s) * phi_hat(s)`` -> ``[..., W]``; the forcing is ``f(s) = forcing_basis(s) @ w``."""
+        return self.forcing_scale * torch.exp(-self.alpha_phase * s).unsqueeze(-1) * self.normalized_rbf(s)
+
+    def impulse_response(self, u: torch.Tensor) -> torch.Tensor:
+        """``k(u) = u e^{-alpha u / 2}``: response of the critically damped system to a unit impulse."""
+        return u * torch.exp(-0.5 * self.alpha * u)
+
+    def _precompute(self, num_grid: int) -> torch.Tensor:
+        """``Phi_i(s_n) = int_0^{s_n} k(s_n - sigma) c x(sigma) phi_hat_i(sigma) d sigma`` on the grid.
+
+        Trapezoidal rule on the uniform grid (the ``sigma = s_n`` end term vanishes since ``k(0) = 0``),
+        i.e. a causal discrete convolution evaluated with a float64 FFT. Error O(grid_step^2).
+        """
+        s = torch.linspace(0.0, self.s_max, num_grid, dtype=torch.float64)
+        g = self.forcing_basis(s)  # [G, W]
+        g[0] *= 0.5  # trapezoid weight at sigma = 0
+        k = self.impulse_response(s)  # [G]
+        n = 2 * num_grid
+        spec = torch.fft.rfft(k, n=n).unsqueeze(-1) * torch.fft.rfft(g, n=n, dim=0)
+        phi = torch.fft.irfft(spec, n=n, dim=0)[:num_grid] * self.grid_step
+        phi[0] = 0.0
+        return phi
+
+    # --- closed-form solution ----------------------------------------------------------------------
+    def weight_basis(self, s: torch.Tensor) -> torch.Tensor:
+        """``Phi(s)`` -> ``[..., W]`` by linear interpolation of the float64 grid (auto-scaled if enabled).
+
+        Differentiable w.r.t. ``s`` (slope of the grid segment); ``s`` is clamped to ``[0, s_max]``.
+        """
+        grid = self.phi_grid.to(s.dtype)
+        pos = s.clamp(0.0, self.s_max) / self.grid_step
+        i0 = pos.detach().floor().long().clamp_(0, grid.shape[0] - 2)
+        frac = (pos - i0.to(pos.dtype)).unsqueeze(-1)
+        g0 = grid[i0]
+        return g0 + frac * (grid[i0 + 1] - g0)
+
+    def homogeneous(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``xi1(s) = (1 + alpha s/2) e^{-alpha s/2}``, ``xi2(s) = s e^{-alpha s/2}`` (analytic)."""
+        e = torch.exp(-0.5 * self.alpha * s)
+        return (1.0 + 0.5 * self.alpha * s) * e, s * e
+
+    def basis(self, s: torch.Tensor) -> torch.Tensor:
+        """``H(s) = [Phi_1..Phi_W, 1 - xi1]`` -> ``[..., W + 1]``, so that the forced part is ``H^T [w; g]``."""
+        xi1, _ = self.homogeneous(s)
+        return torch.cat([self.weight_basis(s), (1.0 - xi1).unsqueeze(-1)], dim=-1)
+
+    def positions(
+        self, weights: torch.Tensor, goal: torch.Tensor, tau: torch.Tensor, y0: torch.Tensor,
+        times: torch.Tensor, dy0: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``y(t)`` of the closed form above -> ``[..., Q]`` (SPEC §4).
+
+        Args:
+            weights: ``[..., W]``; goal, tau, y0 (and dy0, velocity dy/dt at t = 0, default 0): ``[...]``.
+            times: ``[..., Q]`` or ``[Q]`` in trajectory time units.
+
+        All leading dims broadcast. The basis is evaluated on ``broadcast(tau[..., None], times)`` only,
+        so give tau a singleton DOF dim (e.g. ``[N, 1]`` against weights ``[N, D, W]``) to share it.
+        Gradients flow to weights, goal, tau (and y0, dy0).
+        """
+        if weights.shape[-1] != self.num_basis:
+            raise ValueError(f"weights must end with {self.num_basis} basis weights, got {tuple(weights.shape)}")
+        s = times / tau.unsqueeze(-1)  # [..., Q]
+        forced = (self.weight_basis(s) @ weights.unsqueeze(-1)).squeeze(-1)  # [..., Q]
+        xi1, xi2 = self.homogeneous(s)
+        y0_, g_ = y0.unsqueeze(-1), goal.unsqueeze(-1)
+        if self.relative_goal:
+            y = y0_ + (1.0 - xi1) * g_ + forced
+        else:
+            y = xi1 * y0_ + (1.0 - xi1) * g_ + forced
+        if dy0 is not None:
+            y = y + xi2 * (tau * dy0).unsqueeze(-1)
+        return y
+
+    def extra_repr(self) -> str:
+        return (
+            f"num_basis={self.num_basis}, alpha={self.alpha}, alpha_phase={self.alpha_phase}, "
+            f"duration={self.duration}, tau_min={self.tau_min}, grid={self.phi_grid.shape[0]}, "
+            f"forcing_scale={self.forcing_scale:g}, relative_goal={self.relative_goal}, "
+            f"auto_scale={self.auto_scale}"
+        )
+
+
+def tau_from_logit(o: torch.Tensor, tau_min: float = 0.3, tau_range: float = 3.0) -> torch.Tensor:
+    """Per-node time constant ``tau = tau_min + tau_range * sigmoid(o)`` in ``(0.3, 3.3)`` (SPEC §4)."""
+    return tau_min + tau_range * torch.sigmoid(o)
+
+
+__all__ = ["ProDMP", "tau_from_logit"]

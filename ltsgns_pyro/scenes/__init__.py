@@ -1,0 +1,1 @@
+"""Ground-truth FEM simulator: scenes made of declared effects (SPEC §1)."""

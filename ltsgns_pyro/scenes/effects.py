@@ -1,0 +1,202 @@
+"""Effects a scene can declare, and the registry that maps their names to classes (SPEC §1).
+
+Every effect is a small class, vectorised over its elements or nodes. The simulator calls only the hooks
+an effect overrides:
+
+* ``assemble(ctx, x, v, t1, h, A, rhs)`` adds its share to the linearly implicit backward-Euler system
+  ``(M + h D + h² K) Δv = h (f − D v − h K v)`` (matrix data ``A`` on the shared sparsity pattern,
+  right-hand side ``rhs``), evaluated at the start of the sub-step for the end time ``t1``;
+* ``constrained_nodes()`` / ``target(t)``: prescribed positions (fixed or kinematic nodes);
+* ``post_step(x, v, t1)``: corrections after the solve (contact projection);
+* ``max_speed()``: the speed of a kinematic object, for automatic sub-stepping;
+* ``track(t)``: positions of a kinematic object to record (collider mesh, gripper).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from .elasticity import CorotationalP1
+
+if TYPE_CHECKING:
+    from .integrator import SystemContext
+    from .scene import Scene
+
+
+class Effect:
+    """Base class; subclasses set ``name`` and override the hooks they need."""
+
+    name: ClassVar[str] = "effect"
+    order: ClassVar[int] = 0  # assembly order: damping (10) needs the stiffness and mass of this sub-step
+
+    def __init__(self, scene: Scene, ctx: SystemContext) -> None:
+        self.scene = scene
+        self.ctx = ctx
+
+    def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def constrained_nodes(self) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def target(self, t: float) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def post_step(self, x: np.ndarray, v: np.ndarray, t1: float) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def max_speed(self) -> float:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def track(self, t: float) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+def overrides(effect: Effect, hook: str) -> bool:
+    """True if the effect's class implements ``hook`` (the simulator calls nothing else)."""
+    return getattr(type(effect), hook) is not getattr(Effect, hook)
+
+
+class Elasticity(Effect):
+    """Corotational linear P1 elasticity (plane-stress triangles or tetrahedra), see ``elasticity.py``."""
+
+    name = "elasticity"
+
+    def __init__(self, scene: Scene, ctx: SystemContext) -> None:
+        super().__init__(scene, ctx)
+        self.model = CorotationalP1.build(scene.nodes, scene.cells, scene.youngs_modulus, scene.poisson_ratio)
+        ctx.has_elasticity = True
+
+    def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
+        fe, R = self.model.forces_and_rotations(x.reshape(-1, ctx.dim))
+        kdata = ctx.pattern.assemble(self.model.stiffness_blocks(R))
+        kv = ctx.pattern.matvec(kdata, v)
+        ctx.k_elastic, ctx.k_elastic_v = kdata, kv
+        A += (h * h) * kdata
+        rhs += h * ctx.pattern.scatter(fe) - (h * h) * kv
+
+
+class LumpedMass(Effect):
+    """Row-sum lumped P1 mass: each element gives ``ρ V / (d+1)`` to each of its nodes."""
+
+    name = "lumped_mass"
+
+    def __init__(self, scene: Scene, ctx: SystemContext) -> None:
+        super().__init__(scene, ctx)
+        ref = CorotationalP1.build(scene.nodes, scene.cells, 1.0, 0.0)
+        if not scene.density > 0:
+            raise ValueError(f"LumpedMass: density must be positive, got {scene.density}")
+        share = np.repeat(scene.density * ref.volume / (ctx.dim + 1), ctx.dim + 1)
+        m = np.bincount(ref.cells.ravel(), weights=share, minlength=ctx.num_nodes)
+        ctx.mass = np.repeat(m, ctx.dim)
+
+    def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
+        A[ctx.pattern.dof_diag] += ctx.mass
+
+
+class RayleighDamping(Effect):
+    """Rayleigh damping ``D = α M + β K`` (elastic stiffness of the sub-step), α = β = 0.1 (SOFA)."""
+
+    name = "rayleigh_damping"
+    order = 10
+
+    def __init__(self, scene: Scene, ctx: SystemContext, alpha: float = 0.1, beta: float = 0.1) -> None:
+        super().__init__(scene, ctx)
+        if alpha < 0 or beta < 0:
+            raise ValueError(f"RayleighDamping: alpha and beta must be >= 0, got {alpha}, {beta}")
+        self.alpha, self.beta = float(alpha), float(beta)
+
+    def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
+        if self.alpha and ctx.mass is not None:
+            A[ctx.pattern.dof_diag] += (h * self.alpha) * ctx.mass
+            rhs -= (h * self.alpha) * ctx.mass * v
+        if self.beta and ctx.k_elastic is not None:
+            A += (h * self.beta) * ctx.k_elastic
+            rhs -= (h * self.beta) * ctx.k_elastic_v
+
+
+class Gravity(Effect):
+    """Constant body force ``m g`` on every node (needs ``lumped_mass`` declared before it)."""
+
+    name = "gravity"
+
+    def __init__(self, scene: Scene, ctx: SystemContext, g: Any = None) -> None:
+        super().__init__(scene, ctx)
+        if ctx.mass is None:
+            raise ValueError("Gravity: needs the 'lumped_mass' effect declared before 'gravity'")
+        gvec = np.zeros(ctx.dim) if g is None else np.asarray(g, dtype=np.float64)
+        if g is None:
+            gvec[1] = -9.81
+        if gvec.shape != (ctx.dim,):
+            raise ValueError(f"Gravity: g must have {ctx.dim} components, got {gvec.shape}")
+        self.force = ctx.mass * np.tile(gvec, ctx.num_nodes)
+
+    def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
+        rhs += h * self.force
+
+
+class FixedNodes(Effect):
+    """Nodes held at their rest positions (zero velocity)."""
+
+    name = "fixed_nodes"
+
+    def __init__(self, scene: Scene, ctx: SystemContext, nodes: Any = "fixed") -> None:
+        super().__init__(scene, ctx)
+        self.nodes = scene.node_set(nodes)
+        self.rest = np.asarray(scene.nodes, dtype=np.float64)[self.nodes]
+
+    def constrained_nodes(self) -> np.ndarray:
+        return self.nodes
+
+    def target(self, t: float) -> np.ndarray:
+        return self.rest
+
+
+class KinematicNodes(Effect):
+    """Nodes moving with prescribed constant velocity ``X + velocity · (t − start)`` (the gripper)."""
+
+    name = "kinematic_nodes"
+
+    def __init__(self, scene: Scene, ctx: SystemContext, nodes: Any = "gripper", velocity: Any = None,
+                 start: float = 0.0) -> None:
+        super().__init__(scene, ctx)
+        self.nodes = scene.node_set(nodes)
+        self.rest = np.asarray(scene.nodes, dtype=np.float64)[self.nodes]
+        self.velocity = np.zeros(ctx.dim) if velocity is None else np.asarray(velocity, dtype=np.float64)
+        if self.velocity.shape != (ctx.dim,):
+            raise ValueError(f"KinematicNodes: velocity must have {ctx.dim} components")
+        self.start = float(start)
+
+    def constrained_nodes(self) -> np.ndarray:
+        return self.nodes
+
+    def target(self, t: float) -> np.ndarray:
+        return self.rest + self.velocity * max(t - self.start, 0.0)
+
+    def max_speed(self) -> float:
+        return float(np.linalg.norm(self.velocity))
+
+    def track(self, t: float) -> np.ndarray:
+        return self.target(t)
+
+
+def _contact_classes() -> dict[str, type[Effect]]:
+    from .contact import DiskContact, SphereContact
+
+    return {DiskContact.name: DiskContact, SphereContact.name: SphereContact}
+
+
+EFFECTS: dict[str, type[Effect]] = {
+    cls.name: cls for cls in (Elasticity, LumpedMass, RayleighDamping, Gravity, FixedNodes, KinematicNodes)
+}
+EFFECTS.update(_contact_classes())
+
+
+def effect_class(name: str) -> type[Effect]:
+    """Look an effect up by name; ``ValueError`` naming it and the known names if it is unknown."""
+    try:
+        return EFFECTS[name]
+    except KeyError:
+        raise ValueError(f"unknown effect {name!r}; known effects: {', '.join(sorted(EFFECTS))}") from None

@@ -1,0 +1,166 @@
+"""Corotational linear P1 elasticity, vectorised over elements (SPEC §1, effect ``Elasticity``).
+
+Triangles are plane stress (unit thickness), tetrahedra are 3D. With the deformation gradient
+``F = Σ_a x_a g_aᵀ`` (``g_a`` the constant P1 shape-function gradients) and its polar decomposition
+``F = R S``, the element energy is the corotated linear energy
+
+    Ψ(F) = V [ μ ‖F − R‖² + λ/2 (tr(RᵀF) − d)² ]                                   (E1)
+
+whose exact gradient is the first Piola stress ``P = 2μ (F − R) + λ (tr(RᵀF) − d) R`` (E2), i.e. the
+linear-elastic stress of the unrotated strain ``S − I`` rotated back by ``R`` — the same force as SOFA's
+corotational ``f = −R K₀ (Rᵀx − X)``. The tangent used by the integrator is the warped stiffness
+``K_e = R K₀ Rᵀ`` (E3), per node pair ``K_ab = V [μ (g_a·g_b) I + μ h_b h_aᵀ + λ h_a h_bᵀ]`` with
+``h = R g``: symmetric, positive semidefinite, exact at any rigidly rotated rest state.
+Plane stress uses ``λ* = E ν / (1 − ν²)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def lame_parameters(youngs_modulus: float, poisson_ratio: float, dim: int) -> tuple[float, float]:
+    """Lamé ``(λ, μ)`` for 3D (``dim=3``) or plane stress (``dim=2``, ``λ* = Eν/(1−ν²)``).
+
+    Raises ``ValueError`` naming the value when ``E ≤ 0`` or ``ν`` lies outside ``(−1, 0.5)`` (3D) or
+    ``(−1, 1)`` (plane stress).
+    """
+    E, nu = float(youngs_modulus), float(poisson_ratio)
+    if not np.isfinite(E) or E <= 0:
+        raise ValueError(f"Elasticity: Young's modulus must be positive and finite, got E={E}")
+    hi = 0.5 if dim == 3 else 1.0
+    if not np.isfinite(nu) or not -1.0 < nu < hi:
+        kind = "3D" if dim == 3 else "plane stress"
+        raise ValueError(f"Elasticity: Poisson's ratio nu={nu} outside the valid range (-1, {hi}) for {kind}")
+    mu = E / (2.0 * (1.0 + nu))
+    lam = E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)) if dim == 3 else E * nu / (1.0 - nu * nu)
+    return lam, mu
+
+
+def _det(m: np.ndarray) -> np.ndarray:
+    """Determinants of a batch of 2×2 or 3×3 matrices (explicit formulas, faster than LAPACK here)."""
+    if m.shape[-1] == 2:
+        return m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]
+    return (
+        m[:, 0, 0] * (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1])
+        - m[:, 0, 1] * (m[:, 1, 0] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 0])
+        + m[:, 0, 2] * (m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0])
+    )
+
+
+def orient_and_check(nodes: np.ndarray, cells: np.ndarray, rel_tol: float = 1e-10) -> np.ndarray:
+    """Return ``cells`` with positive orientation; raise ``ValueError`` for degenerate elements.
+
+    An element is degenerate when ``|det(Dm)| ≤ rel_tol · (longest edge)^d`` (zero area / volume).
+    """
+    nodes = np.asarray(nodes, dtype=np.float64)
+    cells = np.array(cells, dtype=np.int64)
+    d = nodes.shape[1]
+    if cells.ndim != 2 or cells.shape[1] != d + 1:
+        raise ValueError(f"Elasticity: expected [*, {d + 1}] cells for a {d}D mesh, got {cells.shape}")
+    dm = np.swapaxes(nodes[cells[:, 1:]] - nodes[cells[:, :1]], 1, 2)
+    det = _det(dm)
+    edge = np.linalg.norm(dm, axis=1).max(axis=1)
+    bad = np.flatnonzero(np.abs(det) <= rel_tol * edge**d)
+    if bad.size:
+        kind = "triangle" if d == 2 else "tetrahedron"
+        measure = "area" if d == 2 else "volume"
+        raise ValueError(
+            f"Elasticity: degenerate (zero-{measure}) {kind} {int(bad[0])} with nodes "
+            f"{cells[bad[0]].tolist()} ({bad.size} degenerate element(s) in total)"
+        )
+    neg = det < 0
+    cells[neg] = cells[neg][:, [0, 2, 1] + list(range(3, d + 1))]
+    return cells
+
+
+@dataclass
+class CorotationalP1:
+    """Per-element reference data and the vectorised force / stiffness kernels (E1–E3)."""
+
+    cells: np.ndarray  # [Ne, d+1]
+    volume: np.ndarray  # [Ne]
+    grads: np.ndarray  # [Ne, d+1, d] shape-function gradients g_a
+    lam: float
+    mu: float
+
+    @classmethod
+    def build(cls, nodes: np.ndarray, cells: np.ndarray, youngs_modulus: float, poisson_ratio: float):
+        """Precompute reference volumes and gradients; validates material and mesh."""
+        nodes = np.asarray(nodes, dtype=np.float64)
+        d = nodes.shape[1]
+        lam, mu = lame_parameters(youngs_modulus, poisson_ratio, d)
+        cells = orient_and_check(nodes, cells)
+        dm = np.swapaxes(nodes[cells[:, 1:]] - nodes[cells[:, :1]], 1, 2)  # columns X_k - X_0
+        inv = np.linalg.inv(dm)  # rows are g_1..g_d
+        grads = np.concatenate([-inv.sum(axis=1, keepdims=True), inv], axis=1)
+        volume = _det(dm) / (2.0 if d == 2 else 6.0)
+        return cls(cells, volume, grads, lam, mu)
+
+    @property
+    def dim(self) -> int:
+        return int(self.grads.shape[2])
+
+    def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
+        """``F [Ne, d, d] = Σ_a x_a g_aᵀ``."""
+        return np.einsum("eai,eaj->eij", x[self.cells], self.grads)
+
+    def jacobians(self, x: np.ndarray) -> np.ndarray:
+        """``J = det F`` per element (positive iff the element is not inverted)."""
+        return _det(self.deformation_gradient(x))
+
+    @staticmethod
+    def rotations(F: np.ndarray) -> np.ndarray:
+        """Rotation factor ``R`` of the polar decomposition ``F = R S`` (closed form in 2D, SVD in 3D)."""
+        if F.shape[-1] == 2:
+            th = np.arctan2(F[:, 1, 0] - F[:, 0, 1], F[:, 0, 0] + F[:, 1, 1])
+            c, s = np.cos(th), np.sin(th)
+            return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+        u, _, vt = np.linalg.svd(F)
+        r = u @ vt
+        flip = _det(r) < 0
+        if flip.any():
+            u = u.copy()
+            u[flip, :, 2] *= -1.0
+            r[flip] = u[flip] @ vt[flip]
+        return r
+
+    def energy(self, x: np.ndarray) -> float:
+        """Total elastic energy (E1)."""
+        F = self.deformation_gradient(x)
+        R = self.rotations(F)
+        tr = np.einsum("eij,eij->e", R, F) - self.dim
+        psi = self.mu * ((F - R) ** 2).sum(axis=(1, 2)) + 0.5 * self.lam * tr**2
+        return float((self.volume * psi).sum())
+
+    def forces_and_rotations(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Element nodal forces ``[Ne, d+1, d] = −V P g_a`` (E2) and the rotations ``R``."""
+        F = self.deformation_gradient(x)
+        R = self.rotations(F)
+        tr = np.einsum("eij,eij->e", R, F) - self.dim
+        P = 2.0 * self.mu * (F - R) + (self.lam * tr)[:, None, None] * R
+        return -np.einsum("e,eij,eaj->eai", self.volume, P, self.grads), R
+
+    def nodal_forces(self, x: np.ndarray) -> np.ndarray:
+        """Assembled internal forces ``[N, d] = −∂E/∂x``."""
+        fe, _ = self.forces_and_rotations(x)
+        out = np.zeros_like(x)
+        np.add.at(out, self.cells, fe)
+        return out
+
+    def stiffness_blocks(self, R: np.ndarray | None = None) -> np.ndarray:
+        """Element stiffness ``[Ne, (d+1)d, (d+1)d]`` in ``(node, dim)`` order: ``R K₀ Rᵀ`` (E3).
+
+        ``R=None`` gives the small-strain stiffness ``K₀``.
+        """
+        g = self.grads
+        h = g if R is None else np.einsum("eij,eaj->eai", R, g)
+        ne, a, d = g.shape
+        gg = np.einsum("eai,ebi->eab", g, g)
+        k = np.einsum("eab,ij->eaibj", self.mu * gg, np.eye(d))
+        k += self.mu * np.einsum("ebi,eaj->eaibj", h, h)
+        k += self.lam * np.einsum("eai,ebj->eaibj", h, h)
+        k *= self.volume[:, None, None, None, None]
+        return k.reshape(ne, a * d, a * d)
