@@ -17,7 +17,7 @@ All functions accept points ``z`` with any number of leading sample dimensions: 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -30,6 +30,8 @@ __all__ = [
     "log_prob",
     "log_prob_and_grad",
     "mixture_moments",
+    "mixture_terms",
+    "precision_times_diff",
     "precision_to_chol",
     "responsibilities",
     "sample",
@@ -46,6 +48,20 @@ class GMM:
     log_weights: Tensor
     means: Tensor
     chol: Tensor
+    _chol_inv: Tensor | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def chol_inv(self) -> Tensor:
+        """:math:`L^{-1}` ``[B, K, d, d]`` (lower triangular), computed once per GMM object.
+
+        Whitening many points with one small inverse and a batched matmul is far faster on CPU than a
+        triangular solve per point; for d = 8 and the condition numbers SEMTRUX keeps (PD-checked) the
+        accuracy in float64 is ample.
+        """
+        if self._chol_inv is None:
+            eye = torch.eye(self.dim, dtype=self.chol.dtype).expand_as(self.chol)
+            self._chol_inv = torch.linalg.solve_triangular(self.chol, eye, upper=False)
+        return self._chol_inv
 
     @property
     def batch_size(self) -> int:
@@ -60,6 +76,7 @@ class GMM:
         return self.means.shape[2]
 
     def clone(self) -> GMM:
+        """Deep copy of the three parameter tensors."""
         return GMM(self.log_weights.clone(), self.means.clone(), self.chol.clone())
 
     def covariances(self) -> Tensor:
@@ -74,7 +91,7 @@ class GMM:
 def _whiten(gmm: GMM, z: Tensor) -> tuple[Tensor, Tensor]:
     """Return ``diff = z - mu [..., B, K, d]`` and ``y = L^{-1} diff``."""
     diff = z.unsqueeze(-2) - gmm.means  # [..., B, K, d]
-    y = torch.linalg.solve_triangular(gmm.chol, diff.unsqueeze(-1), upper=False).squeeze(-1)
+    y = torch.einsum("bkij,...bkj->...bki", gmm.chol_inv, diff)
     return diff, y
 
 
@@ -100,33 +117,37 @@ def responsibilities(gmm: GMM, z: Tensor) -> Tensor:
     return torch.softmax(gmm.log_weights + component_log_prob(gmm, z), dim=-1)
 
 
-def log_prob_and_grad(gmm: GMM, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    r"""Mixture log-density, its closed-form gradient and the component log-densities.
+def mixture_terms(gmm: GMM, z: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    r"""Everything SEMTRUX needs at points ``z [..., B, d]`` in one pass.
 
-    .. math::
-
-        \nabla_z \log q(z) = \sum_k r_k(z)\, \Lambda_k (\mu_k - z)
-
-    Returns ``(log_q [..., B], grad [..., B, d], comp_log_prob [..., B, K])``.
+    Returns ``(log_q [..., B], grad_log_q [..., B, d], comp_log_prob [..., B, K], prec_diff [..., B, K, d])``
+    with :math:`\text{prec\_diff}_k = \Lambda_k (z - \mu_k)` and
+    :math:`\nabla_z \log q(z) = \sum_k r_k(z)\, \Lambda_k (\mu_k - z)`.
     """
     d = gmm.dim
-    diff, y = _whiten(gmm, z)
+    _, y = _whiten(gmm, z)
     comp = -0.5 * (y * y).sum(-1) - 0.5 * _log_det(gmm.chol) - 0.5 * d * math.log(2 * math.pi)
     joint = gmm.log_weights + comp
     log_q = torch.logsumexp(joint, dim=-1)
     resp = torch.softmax(joint, dim=-1)
-    # Lambda (z - mu) = L^{-T} L^{-1} (z - mu)
-    prec_diff = torch.linalg.solve_triangular(
-        gmm.chol.transpose(-1, -2), y.unsqueeze(-1), upper=True
-    ).squeeze(-1)
+    prec_diff = torch.einsum("bkji,...bkj->...bki", gmm.chol_inv, y)  # L^{-T} L^{-1} (z - mu)
     grad = -(resp.unsqueeze(-1) * prec_diff).sum(-2)
-    return log_q, grad, comp
+    return log_q, grad, comp, prec_diff
+
+
+def log_prob_and_grad(gmm: GMM, z: Tensor) -> tuple[Tensor, Tensor]:
+    r"""Mixture log-density and its closed-form gradient :math:`\sum_k r_k(z)\Lambda_k(\mu_k - z)`.
+
+    Returns ``(log_q [..., B], grad [..., B, d])``.
+    """
+    log_q, grad, _, _ = mixture_terms(gmm, z)
+    return log_q, grad
 
 
 def precision_times_diff(gmm: GMM, z: Tensor) -> Tensor:
     r""":math:`\Lambda_k (z - \mu_k)` for every component, ``z [..., B, d] -> [..., B, K, d]``."""
     _, y = _whiten(gmm, z)
-    return torch.linalg.solve_triangular(gmm.chol.transpose(-1, -2), y.unsqueeze(-1), upper=True).squeeze(-1)
+    return torch.einsum("bkji,...bkj->...bki", gmm.chol_inv, y)
 
 
 def sample_components(gmm: GMM, eps: Tensor) -> Tensor:
@@ -181,7 +202,10 @@ def precision_to_chol(precision: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def mixture_moments(gmm: GMM) -> tuple[Tensor, Tensor]:
-    r"""Mixture mean :math:`\sum_k w_k\mu_k` and covariance :math:`\sum_k w_k(\Sigma_k + \mu_k\mu_k^\top) - \bar\mu\bar\mu^\top`."""
+    r"""Mixture mean :math:`\bar\mu = \sum_k w_k\mu_k` and covariance.
+
+    .. math:: \bar\Sigma = \sum_k w_k(\Sigma_k + \mu_k\mu_k^\top) - \bar\mu\bar\mu^\top
+    """
     w = gmm.log_weights.exp()
     mean = (w.unsqueeze(-1) * gmm.means).sum(-2)
     second = gmm.covariances() + gmm.means.unsqueeze(-1) * gmm.means.unsqueeze(-2)

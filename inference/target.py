@@ -165,14 +165,22 @@ class PyroModelTarget(CallableTarget):
 
     def log_density(self, z: Tensor) -> Tensor:  # type: ignore[override]
         S, B, _ = z.shape
-        if B != self.info.num_tasks:
+        try:
+            with poutine.block(), pyro.plate("_semtrux_samples", S, dim=self.sample_dim):
+                conditioned = poutine.condition(self.model, data={self.site: z})
+                tr = poutine.trace(conditioned).get_trace(*self.args, **self.kwargs)
+            tr.compute_log_prob()
+        except (ValueError, RuntimeError) as err:
             raise ValueError(
-                f"{B} task rows given but the model's plate {self.info.plate_name!r} has size {self.info.num_tasks}"
+                f"evaluating the model with site {self.site!r} conditioned on z of shape {list(z.shape)} "
+                f"[samples, tasks, d] failed; check that task_ids match the model's task plate: {err}"
+            ) from err
+        frames = [f for f in tr.nodes[self.site]["cond_indep_stack"] if f.name == self.info.plate_name]
+        if frames and frames[0].size != B:
+            raise ValueError(
+                f"{B} task rows (task_ids) given but the model's plate {self.info.plate_name!r} has size "
+                f"{frames[0].size}"
             )
-        with poutine.block(), pyro.plate("_semtrux_samples", S, dim=self.sample_dim):
-            conditioned = poutine.condition(self.model, data={self.site: z})
-            tr = poutine.trace(conditioned).get_trace(*self.args, **self.kwargs)
-        tr.compute_log_prob()
         total = z.new_zeros(S, B)
         for name, node in tr.nodes.items():
             if node["type"] != "sample" or (name != self.site and not node["is_observed"]):

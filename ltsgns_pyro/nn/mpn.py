@@ -66,7 +66,8 @@ class EdgeUpdate(nn.Module):
             p_src = F.linear(h, w[:, :H])  # [N, hidden]: W1 h on nodes, before gathering
             p_dst = F.linear(h, w[:, H : 2 * H])  # [N, hidden]: W2 h
             pre = torch.addmm(b, e, w[:, 2 * H :].t())  # [E, hidden]: W3 e + b
-            return pre + p_src.index_select(0, src) + p_dst.index_select(0, dst)
+            pre.add_(p_src.index_select(0, src))  # in place: addmm does not save its output
+            return pre.add_(p_dst.index_select(0, dst))
         x = torch.cat([h.index_select(0, src), h.index_select(0, dst), e], dim=-1)  # [E, 3H]
         return self.first(x)
 

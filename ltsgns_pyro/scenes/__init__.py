@@ -1,1 +1,37 @@
-"""Ground-truth FEM simulator: scenes made of declared effects (SPEC §1)."""
+"""Ground-truth FEM simulator: scenes made of declared effects (SPEC §1).
+
+Public API: :class:`Scene` + :class:`EffectSpec` (a scene as data), :func:`simulate` /
+:class:`Simulator` (linearly implicit backward Euler over the declared effects only), the effect
+registry :data:`EFFECTS`, and the two seeded task generators :func:`generate_plate` and
+:func:`generate_tissue` (see :data:`GENERATORS`, :data:`DEFAULT_SPLITS`).
+"""
+
+from .contact import DiskContact, SphereContact
+from .effects import (
+    Effect,
+    Elasticity,
+    FixedNodes,
+    Gravity,
+    KinematicNodes,
+    LumpedMass,
+    RayleighDamping,
+)
+from .elasticity import CorotationalP1, lame_parameters
+from .integrator import SimulationResult, Simulator, simulate
+from .plate import build_plate_scene, generate_plate
+from .registry import EFFECTS, effect_class
+from .scene import EffectSpec, Scene, SimulationError
+from .tissue import build_tissue_scene, generate_tissue, tissue_youngs_modulus
+from .trajectory import TASKS, Trajectory
+
+GENERATORS = {"plate": generate_plate, "tissue": generate_tissue}
+DEFAULT_SPLITS = {"plate": (675, 135, 135), "tissue": (600, 120, 120)}
+
+__all__ = [
+    "DEFAULT_SPLITS", "EFFECTS", "GENERATORS", "TASKS",
+    "CorotationalP1", "DiskContact", "Effect", "EffectSpec", "Elasticity", "FixedNodes", "Gravity",
+    "KinematicNodes", "LumpedMass", "RayleighDamping", "Scene", "SimulationError", "SimulationResult",
+    "Simulator", "SphereContact", "Trajectory",
+    "build_plate_scene", "build_tissue_scene", "effect_class", "generate_plate", "generate_tissue",
+    "lame_parameters", "simulate", "tissue_youngs_modulus",
+]

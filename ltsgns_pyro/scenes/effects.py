@@ -180,23 +180,3 @@ class KinematicNodes(Effect):
 
     def track(self, t: float) -> np.ndarray:
         return self.target(t)
-
-
-def _contact_classes() -> dict[str, type[Effect]]:
-    from .contact import DiskContact, SphereContact
-
-    return {DiskContact.name: DiskContact, SphereContact.name: SphereContact}
-
-
-EFFECTS: dict[str, type[Effect]] = {
-    cls.name: cls for cls in (Elasticity, LumpedMass, RayleighDamping, Gravity, FixedNodes, KinematicNodes)
-}
-EFFECTS.update(_contact_classes())
-
-
-def effect_class(name: str) -> type[Effect]:
-    """Look an effect up by name; ``ValueError`` naming it and the known names if it is unknown."""
-    try:
-        return EFFECTS[name]
-    except KeyError:
-        raise ValueError(f"unknown effect {name!r}; known effects: {', '.join(sorted(EFFECTS))}") from None

@@ -16,7 +16,7 @@ Plane stress uses ``λ* = E ν / (1 − ν²)``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -76,6 +76,25 @@ def orient_and_check(nodes: np.ndarray, cells: np.ndarray, rel_tol: float = 1e-1
     return cells
 
 
+def _polar_3d(F: np.ndarray, iterations: int = 30, tol: float = 1e-13) -> np.ndarray:
+    """Rotation of ``F = R S`` by the scaled Newton iteration ``R ← ½(γR + γ⁻¹R⁻ᵀ)`` (Higham), batched.
+
+    Requires ``det F > 0`` (the integrator rejects any state violating it); converges quadratically.
+    """
+    r = F.copy()
+    for _ in range(iterations):
+        cof = np.stack([np.cross(r[:, :, 1], r[:, :, 2]), np.cross(r[:, :, 2], r[:, :, 0]),
+                        np.cross(r[:, :, 0], r[:, :, 1])], axis=2)  # cofactor matrix = det(r) r^{-T}
+        det = np.einsum("ei,ei->e", r[:, :, 0], cof[:, :, 0])
+        gamma = np.abs(det) ** (-1.0 / 3.0)
+        new = 0.5 * (gamma[:, None, None] * r + (1.0 / (gamma * det))[:, None, None] * cof)
+        delta = np.abs(new - r).max()
+        r = new
+        if delta < tol:
+            break
+    return r
+
+
 @dataclass
 class CorotationalP1:
     """Per-element reference data and the vectorised force / stiffness kernels (E1–E3)."""
@@ -85,6 +104,7 @@ class CorotationalP1:
     grads: np.ndarray  # [Ne, d+1, d] shape-function gradients g_a
     lam: float
     mu: float
+    _k_iso: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def build(cls, nodes: np.ndarray, cells: np.ndarray, youngs_modulus: float, poisson_ratio: float):
@@ -105,7 +125,7 @@ class CorotationalP1:
 
     def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
         """``F [Ne, d, d] = Σ_a x_a g_aᵀ``."""
-        return np.einsum("eai,eaj->eij", x[self.cells], self.grads)
+        return np.matmul(np.swapaxes(x[self.cells], 1, 2), self.grads)
 
     def jacobians(self, x: np.ndarray) -> np.ndarray:
         """``J = det F`` per element (positive iff the element is not inverted)."""
@@ -118,14 +138,7 @@ class CorotationalP1:
             th = np.arctan2(F[:, 1, 0] - F[:, 0, 1], F[:, 0, 0] + F[:, 1, 1])
             c, s = np.cos(th), np.sin(th)
             return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-        u, _, vt = np.linalg.svd(F)
-        r = u @ vt
-        flip = _det(r) < 0
-        if flip.any():
-            u = u.copy()
-            u[flip, :, 2] *= -1.0
-            r[flip] = u[flip] @ vt[flip]
-        return r
+        return _polar_3d(F)
 
     def energy(self, x: np.ndarray) -> float:
         """Total elastic energy (E1)."""
@@ -135,13 +148,18 @@ class CorotationalP1:
         psi = self.mu * ((F - R) ** 2).sum(axis=(1, 2)) + 0.5 * self.lam * tr**2
         return float((self.volume * psi).sum())
 
-    def forces_and_rotations(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Element nodal forces ``[Ne, d+1, d] = −V P g_a`` (E2) and the rotations ``R``."""
+    def stress(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First Piola stress ``P [Ne, d, d]`` (E2) and the rotations ``R``."""
         F = self.deformation_gradient(x)
         R = self.rotations(F)
         tr = np.einsum("eij,eij->e", R, F) - self.dim
-        P = 2.0 * self.mu * (F - R) + (self.lam * tr)[:, None, None] * R
-        return -np.einsum("e,eij,eaj->eai", self.volume, P, self.grads), R
+        return 2.0 * self.mu * (F - R) + (self.lam * tr)[:, None, None] * R, R
+
+    def forces_and_rotations(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Element nodal forces ``[Ne, d+1, d] = −V P g_a`` (E2) and the rotations ``R``."""
+        P, R = self.stress(x)
+        P *= self.volume[:, None, None]
+        return -np.matmul(self.grads, np.swapaxes(P, 1, 2)), R
 
     def nodal_forces(self, x: np.ndarray) -> np.ndarray:
         """Assembled internal forces ``[N, d] = −∂E/∂x``."""
@@ -156,11 +174,14 @@ class CorotationalP1:
         ``R=None`` gives the small-strain stiffness ``K₀``.
         """
         g = self.grads
-        h = g if R is None else np.einsum("eij,eaj->eai", R, g)
         ne, a, d = g.shape
-        gg = np.einsum("eai,ebi->eab", g, g)
-        k = np.einsum("eab,ij->eaibj", self.mu * gg, np.eye(d))
-        k += self.mu * np.einsum("ebi,eaj->eaibj", h, h)
-        k += self.lam * np.einsum("eai,ebj->eaibj", h, h)
-        k *= self.volume[:, None, None, None, None]
-        return k.reshape(ne, a * d, a * d)
+        if self._k_iso is None:  # the rotation-invariant part V μ (g_a·g_b) I, computed once
+            gg = np.matmul(g, np.swapaxes(g, 1, 2)) * (self.mu * self.volume)[:, None, None]
+            self._k_iso = (gg[:, :, None, :, None] * np.eye(d)[None, None, :, None, :]).reshape(
+                ne, a * d, a * d)
+        h = (g if R is None else np.matmul(g, np.swapaxes(R, 1, 2))).reshape(ne, a * d)  # h_a = R g_a
+        outer = (h * self.volume[:, None])[:, :, None] * h[:, None, :]  # [(a,i),(b,j)] = V h_ai h_bj
+        k = self.lam * outer
+        k += self.mu * outer.reshape(ne, a, d, a, d).transpose(0, 3, 2, 1, 4).reshape(ne, a * d, a * d)
+        k += self._k_iso
+        return k

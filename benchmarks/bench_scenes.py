@@ -1,0 +1,71 @@
+"""Benchmark the ground-truth scene generators (SPEC §1, issue 2).
+
+Times one trajectory per seed for each task, and a plate scene with vs without its contact effect (the
+same scene minus ``disk_contact``, same sub-steps). Timing is printed, never asserted. The last line is
+exactly ``plate_s_per_traj=X tissue_s_per_traj=Y contact_share=Z`` with
+``Z = (t_with − t_without) / t_without``.
+
+Usage: ``python benchmarks/bench_scenes.py [--quick]`` (``--quick`` finishes within a minute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from ltsgns_pyro.scenes import GENERATORS, Simulator, build_plate_scene
+from ltsgns_pyro.scenes.plate import PLATE_STEPS
+
+
+def time_generator(task: str, seeds: range) -> np.ndarray:
+    gen = GENERATORS[task]
+    out = []
+    for s in seeds:
+        t0 = time.perf_counter()
+        gen(s)
+        out.append(time.perf_counter() - t0)
+    return np.array(out)
+
+
+def time_contact(seeds: range, repeats: int) -> tuple[float, float]:
+    """Mean seconds per plate trajectory with and without the contact effect."""
+    with_c, without_c = [], []
+    for s in seeds:
+        scene, _ = build_plate_scene(s)
+        scene = replace(scene, substeps=Simulator(scene).substeps)
+        bare = scene.without("disk_contact")
+        for _ in range(repeats):
+            for sc, acc in ((scene, with_c), (bare, without_c)):
+                t0 = time.perf_counter()
+                Simulator(sc).run(PLATE_STEPS)
+                acc.append(time.perf_counter() - t0)
+    return float(np.median(with_c)), float(np.median(without_c))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="few seeds, finishes within ~60 s")
+    args = ap.parse_args(argv)
+    n_plate, n_tissue, repeats = (6, 3, 2) if args.quick else (30, 10, 3)
+    GENERATORS["plate"](0)  # warm-up (imports, caches)
+    rows = []
+    plate = time_generator("plate", range(1, 1 + n_plate))
+    rows.append(("plate", plate))
+    tissue = time_generator("tissue", range(1, 1 + n_tissue))
+    rows.append(("tissue", tissue))
+    t_with, t_without = time_contact(range(100, 100 + max(2, n_plate // 2)), repeats)
+    share = (t_with - t_without) / t_without
+    print(f"{'task':<8}{'n':>4}{'mean s':>10}{'min s':>10}{'max s':>10}{'dataset (2 workers)':>22}")
+    sizes = {"plate": 945, "tissue": 840}
+    for task, t in rows:
+        est = sizes[task] * t.mean() / 2 / 60
+        print(f"{task:<8}{t.size:>4}{t.mean():>10.3f}{t.min():>10.3f}{t.max():>10.3f}{est:>17.1f} min")
+    print(f"plate with contact {t_with:.4f} s, without {t_without:.4f} s (median of runs)")
+    print(f"plate_s_per_traj={plate.mean():.4f} tissue_s_per_traj={tissue.mean():.4f} contact_share={share:.4f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,243 @@
+r"""``GMMGuide``: a per-task Gaussian-mixture guide for one latent site, updated by SEMTRUX (SPEC §6).
+
+For a Pyro model whose latent site (default ``"z"``) is a vector per task,
+
+.. code-block:: python
+
+    with pyro.plate("tasks", B):                                   # dim -1
+        z = pyro.sample("z", dist.Normal(0, 1).expand([d]).to_event(1))
+        ...likelihood sites (obs=...) and/or pyro.factor...
+
+the guide holds one mixture per task (a table of ``num_tasks`` rows, gathered by task ids),
+
+.. math::
+
+    q_b(z) = \sum_{k=1}^{K} w_{bk}\,\mathcal N(z;\ \mu_{bk},\ L_{bk}L_{bk}^\top),
+
+and samples the site from ``MixtureSameFamily(Categorical, MultivariateNormal)``, whose ``log_prob`` is
+the mixture :math:`\log q`, so it is a proper guide for ``Predictive`` and ``Trace_ELBO``. It has no
+learnable parameters: :meth:`GMMGuide.update` runs SEMTRUX iterations (natural-gradient trust-region
+steps), evaluating :math:`\log\tilde p(z) = \log p(x\mid z)+\log p(z)` for ``S = K·N_c`` samples per task
+in **one** vectorised model call per iteration (see :class:`~inference.target.PyroModelTarget`), or
+through any callable ``target(z [S, B, d]) -> log p̃ [S, B]`` (a model's fast path).
+
+Example::
+
+    guide = GMMGuide(model, num_tasks=64)
+    guide.update(A, y, num_iters=100)                 # all 64 tasks, batched
+    z = Predictive(model, guide=guide, num_samples=500)(A, y)["z"]
+    with guide.select(torch.tensor([3, 7])):          # forward() on a subset of rows
+        ...
+
+The mixture algebra runs in float64; samples are cast to the model's dtype.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.nn import PyroModule
+from torch import Tensor
+
+from .gmm import GMM, GMMTable, log_prob, mixture_moments, sample
+from .rng import task_normal
+from .semtrux import IterationInfo, SemtruxConfig, SemtruxState, run_semtrux
+from .target import CallableTarget, PyroModelTarget, SiteInfo, TargetDensity, inspect_site
+
+__all__ = ["GMMGuide", "UpdateResult"]
+
+INIT_STREAM = 0
+
+
+@dataclass
+class UpdateResult:
+    """What :meth:`GMMGuide.update` did: per-iteration diagnostics and the number of target evaluations."""
+
+    infos: list[IterationInfo]
+    num_evals: int
+
+    @property
+    def accept_rate(self) -> float:
+        """Fraction of (iteration, task, component) updates that passed the trust region."""
+        if not self.infos:
+            return float("nan")
+        return float(torch.stack([i.accepted for i in self.infos]).double().mean())
+
+
+class GMMGuide(PyroModule):
+    """Per-task full-covariance GMM guide for the site ``site`` of ``model``, updated by SEMTRUX.
+
+    Args:
+        model: the Pyro model (its signature is the guide's signature).
+        num_tasks: rows of the mixture table (all tasks the guide will ever see, e.g. tens of thousands).
+        site: name of the latent vector site inside the task plate.
+        config: :class:`SemtruxConfig` (``num_components`` K and ``dim`` d are taken from it).
+        seed: seed of the per-task random streams (initialisation and SEMTRUX samples).
+        sample_dim: plate dim used for the S samples per task during updates (the task plate is -1).
+        init_mean_std: initial means ~ N(0, init_mean_std² I) (SPEC: 1, the standard-normal prior).
+        init_cov_scale: initial covariances init_cov_scale · I (SPEC: 1).
+    """
+
+    def __init__(
+        self,
+        model: Callable[..., Any],
+        num_tasks: int,
+        site: str = "z",
+        config: SemtruxConfig | None = None,
+        seed: int = 0,
+        sample_dim: int = -2,
+        init_mean_std: float = 1.0,
+        init_cov_scale: float = 1.0,
+    ) -> None:
+        super().__init__(name=f"GMMGuide.{site}")
+        self.config = config if config is not None else SemtruxConfig()
+        object.__setattr__(self, "_model", model)  # not a submodule: its parameters stay out of state_dict
+        self.site = site
+        self.sample_dim = sample_dim
+        self.init_mean_std = float(init_mean_std)
+        self.init_cov_scale = float(init_cov_scale)
+        self._table = GMMTable(num_tasks, self.config.num_components, self.config.dim)
+        for name in GMMTable.FIELDS:
+            self.register_buffer(name, getattr(self._table, name))
+        self.register_buffer("seed", torch.tensor(int(seed), dtype=torch.long))
+        self._info: SiteInfo | None = None
+        self._active: Tensor | None = None
+        self.reset_from_prior()
+
+    # ------------------------------------------------------------------ table access
+    @property
+    def model(self) -> Callable[..., Any]:
+        return self._model
+
+    @property
+    def num_tasks(self) -> int:
+        return self._table.num_tasks
+
+    def _ids(self, task_ids: Tensor | None) -> Tensor:
+        if task_ids is None:
+            return self._active if self._active is not None else torch.arange(self.num_tasks)
+        return self._table.check_ids(task_ids)
+
+    def gmm(self, task_ids: Tensor | None = None) -> GMM:
+        """A copy of the mixtures of ``task_ids`` (default: the selected or all tasks)."""
+        return self._table.gather(self._ids(task_ids))
+
+    def _sync_table(self) -> None:
+        # load_state_dict copies in place, but keep the table bound to the buffers whatever happens
+        for name in GMMTable.FIELDS:
+            setattr(self._table, name, getattr(self, name))
+
+    @contextmanager
+    def select(self, task_ids: Tensor) -> Iterator[GMMGuide]:
+        """Within the block, calling the guide samples the rows ``task_ids`` (in that order)."""
+        previous = self._active
+        self._active = self._table.check_ids(task_ids)
+        try:
+            yield self
+        finally:
+            self._active = previous
+
+    def reset_from_prior(self, task_ids: Tensor | None = None) -> None:
+        """Fresh mixtures: means ~ N(0, I) (seeded per task), covariances I, uniform weights, ε reset."""
+        self._sync_table()
+        ids = torch.arange(self.num_tasks) if task_ids is None else self._table.check_ids(task_ids)
+        K, d = self.config.num_components, self.config.dim
+        zeros = torch.zeros_like(ids)
+        means = self.init_mean_std * task_normal(int(self.seed), ids, zeros, INIT_STREAM, (K, d))
+        chol = math.sqrt(self.init_cov_scale) * torch.eye(d, dtype=torch.float64).expand(len(ids), K, d, d)
+        self._table.scatter(ids, GMM(torch.full((len(ids), K), -math.log(K), dtype=torch.float64), means, chol))
+        self.stepsize[ids] = self.config.initial_stepsize
+        self.last_reward[ids] = float("nan")
+        self.step[ids] = 0
+
+    # ------------------------------------------------------------------ the Pyro guide
+    def site_info(self, *args: Any, **kwargs: Any) -> SiteInfo:
+        """Prototype-trace the model once (cached) and validate the site against the config."""
+        if self._info is None:
+            info = inspect_site(self.model, args, kwargs, self.site)
+            if info.dim != self.config.dim:
+                raise ValueError(
+                    f"site {self.site!r} has dimension {info.dim} but the guide was built for dim="
+                    f"{self.config.dim} (set SemtruxConfig(dim={info.dim}))"
+                )
+            self._info = info
+        return self._info
+
+    def distribution(self, task_ids: Tensor | None = None, dtype: torch.dtype = torch.float64) -> dist.Distribution:
+        """The mixture as a Pyro distribution with ``batch_shape [B]``, ``event_shape [d]``."""
+        g = self.gmm(task_ids)
+        return dist.MixtureSameFamily(
+            dist.Categorical(logits=g.log_weights.to(dtype)),
+            dist.MultivariateNormal(g.means.to(dtype), scale_tril=g.chol.to(dtype)),
+        )
+
+    def forward(self, *args: Any, **kwargs: Any) -> Tensor:
+        """Sample the site for the selected tasks inside the model's task plate."""
+        info = self.site_info(*args, **kwargs)
+        ids = self._ids(None)
+        with pyro.plate(info.plate_name, len(ids), dim=info.plate_dim):
+            return pyro.sample(self.site, self.distribution(ids, info.dtype))
+
+    # ------------------------------------------------------------------ SEMTRUX
+    def update(
+        self,
+        *args: Any,
+        num_iters: int = 1,
+        task_ids: Tensor | None = None,
+        target: TargetDensity | Callable[[Tensor], Tensor] | None = None,
+        **kwargs: Any,
+    ) -> UpdateResult:
+        """Run ``num_iters`` SEMTRUX iterations on the rows ``task_ids`` and write them back.
+
+        Args:
+            *args, **kwargs: the model's arguments for this batch (ignored when ``target`` is given).
+            num_iters: SEMTRUX iterations (reference: 1 per θ step in meta-training, 100–200 at test time).
+            task_ids: ``LongTensor [B]`` rows of the table, in the order of the model's task plate
+                (default: the selected or all tasks).
+            target: instead of the model, a :class:`TargetDensity` or ``fn(z [S, B, d]) -> log p̃ [S, B]``.
+        """
+        self._sync_table()
+        ids = self._ids(task_ids)
+        if target is None:
+            info = self.site_info(*args, **kwargs)
+            target = PyroModelTarget(self.model, args, kwargs, self.site, self.sample_dim, info)
+        elif not isinstance(target, TargetDensity):
+            if not callable(target):
+                raise TypeError(f"target must be a TargetDensity or a callable, got {type(target).__name__}")
+            target = CallableTarget(target)
+        evals0 = target.num_evals
+        gmm = self._table.gather(ids)
+        state = SemtruxState(self.stepsize[ids].clone(), self.last_reward[ids].clone(), self.step[ids].clone())
+        gmm, state, infos = run_semtrux(gmm, state, target, self.config, num_iters, int(self.seed), ids)
+        self._table.scatter(ids, gmm)
+        self.stepsize[ids] = state.stepsize
+        self.last_reward[ids] = state.last_reward
+        self.step[ids] = state.step
+        return UpdateResult(infos, target.num_evals - evals0)
+
+    # ------------------------------------------------------------------ conveniences
+    def sample_latent(
+        self, num_samples: int, task_ids: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Ancestral samples ``[n, B, d]`` (float64) from the mixtures, outside Pyro."""
+        return sample(self.gmm(task_ids), num_samples, generator)[0]
+
+    def log_q(self, z: Tensor, task_ids: Tensor | None = None) -> Tensor:
+        """Mixture log-density ``z [..., B, d] -> [..., B]`` (float64)."""
+        return log_prob(self.gmm(task_ids), z.double())
+
+    def moments(self, task_ids: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Mixture mean ``[B, d]`` and covariance ``[B, d, d]``."""
+        return mixture_moments(self.gmm(task_ids))
+
+    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._sync_table()
+        return out

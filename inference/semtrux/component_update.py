@@ -1,0 +1,87 @@
+r"""Step 4 of SEMTRUX: the KL trust-region component update (SPEC §6), batched over [tasks, components].
+
+With the quadratic reward model :math:`\delta(z)\approx -\tfrac12 z^\top R z + r^\top z` (which already
+contains :math:`-\log q`), maximising :math:`\mathbb E_{q'}[\delta]` subject to
+:math:`\mathrm{KL}(q'\|q)\le\varepsilon` gives :math:`q' \propto q\,\exp(\delta/\eta)`, i.e. in natural
+parameters
+
+.. math::
+
+    \Lambda'(\eta) = \Lambda + R/\eta, \qquad h'(\eta) = \Lambda\mu + r/\eta, \qquad
+    \mu' = \Lambda'^{-1} h', \qquad \eta \ge 1.
+
+:math:`\eta = 1` is the full natural-gradient (Newton) step — for a Gaussian target it lands exactly on
+the target — and a larger :math:`\eta` is a smaller step (:math:`\eta\to\infty` keeps the component).
+The smallest feasible :math:`\eta` is found by a vectorised bisection on :math:`\log\eta\in[0,\log\eta_{max}]`;
+a candidate is feasible when :math:`\Lambda'` is positive definite (``torch.linalg.cholesky_ex`` info 0),
+every number is finite and :math:`\mathrm{KL}(\mathcal N'\|\mathcal N)\le\varepsilon`. If :math:`\eta=1` is
+feasible it is taken; if not even :math:`\eta_{max}` is, the component is kept bit-identical.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..gmm import GMM, gaussian_kl, precision_to_chol
+
+__all__ = ["TrustRegionResult", "trust_region_update"]
+
+
+@dataclass
+class TrustRegionResult:
+    """New components and per-component diagnostics ``[B, K]``."""
+
+    means: Tensor
+    chol: Tensor
+    accepted: Tensor
+    log_eta: Tensor
+    kl: Tensor
+
+
+def _candidate(
+    prec: Tensor, h: Tensor, R: Tensor, r: Tensor, old: GMM, eps: Tensor, log_eta: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    inv_eta = torch.exp(-log_eta)
+    new_prec = prec + R * inv_eta[..., None, None]
+    new_prec = 0.5 * (new_prec + new_prec.transpose(-1, -2))
+    new_h = h + r * inv_eta[..., None]
+    L, info = precision_to_chol(new_prec)
+    mean = (L @ (L.transpose(-1, -2) @ new_h.unsqueeze(-1))).squeeze(-1)
+    kl = gaussian_kl(mean, L, old.means, old.chol)
+    finite = torch.isfinite(kl) & torch.isfinite(mean).all(-1) & torch.isfinite(L).all(-1).all(-1)
+    feasible = (info == 0) & finite & (kl <= eps)
+    return mean, L, kl, feasible
+
+
+def trust_region_update(
+    gmm: GMM, R: Tensor, r: Tensor, eps: Tensor, bisection_steps: int = 30, max_log_eta: float = 35.0
+) -> TrustRegionResult:
+    """Update every component within its KL bound ``eps [B, K]``; infeasible ones stay unchanged."""
+    prec = gmm.precisions()
+    prec = 0.5 * (prec + prec.transpose(-1, -2))
+    h = (prec @ gmm.means.unsqueeze(-1)).squeeze(-1)
+    R = torch.nan_to_num(R, nan=torch.inf)  # a NaN estimate must make every candidate infeasible
+    r = torch.nan_to_num(r, nan=torch.inf)
+    zeros = torch.zeros_like(eps)
+    _, _, _, full_ok = _candidate(prec, h, R, r, gmm, eps, zeros)
+    hi = torch.full_like(eps, max_log_eta)
+    _, _, _, hi_ok = _candidate(prec, h, R, r, gmm, eps, hi)
+    lo = zeros.clone()
+    for _ in range(bisection_steps):
+        mid = 0.5 * (lo + hi)
+        _, _, _, ok = _candidate(prec, h, R, r, gmm, eps, mid)
+        hi = torch.where(ok, mid, hi)
+        lo = torch.where(ok, lo, mid)
+    log_eta = torch.where(full_ok, zeros, hi)
+    mean, L, kl, ok = _candidate(prec, h, R, r, gmm, eps, log_eta)
+    accepted = ok & (full_ok | hi_ok)
+    return TrustRegionResult(
+        means=torch.where(accepted[..., None], mean, gmm.means),
+        chol=torch.where(accepted[..., None, None], L, gmm.chol),
+        accepted=accepted,
+        log_eta=torch.where(accepted, log_eta, torch.full_like(log_eta, torch.inf)),
+        kl=torch.where(accepted, kl, zeros),
+    )

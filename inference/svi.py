@@ -1,0 +1,208 @@
+r"""Gradient-based comparisons through Pyro: ``SVI`` + ``Trace_ELBO`` on the same latent site (SPEC §6).
+
+Guides: ``AutoNormal`` (mean field), ``AutoMultivariateNormal`` (one full-covariance Gaussian over all
+tasks' latents jointly), ``AutoIAFNormal`` (an inverse autoregressive flow over the same joint vector),
+and :class:`GradientGMMGuide`, the same family as ``GMMGuide`` (K full-covariance components per task)
+trained by the reparameterised gradient of the stratified mixture ELBO
+
+.. math::
+
+    \mathcal L = \sum_b \sum_k w_{bk}\ \mathbb E_{\epsilon}\big[\log\tilde p(z_{bk}) - \log q_b(z_{bk})\big],
+    \qquad z_{bk} = \mu_{bk} + L_{bk}\epsilon,
+
+i.e. one ``rsample`` per component and task (a plate over components at dim -2, the per-component
+weight applied with ``poutine.scale`` to model and guide alike) and the **mixture** :math:`\log q` in the
+ELBO. The model's own parameters are held fixed: it runs under ``poutine.block(hide_types=["param"])``,
+so SVI optimises only the guide. Each guide instance gets a fresh set of names in the param store.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import pyro
+import pyro.distributions as dist
+import pyro.poutine as poutine
+import torch
+from pyro.distributions import constraints
+from pyro.distributions.torch_distribution import TorchDistribution
+from pyro.infer import SVI, Trace_ELBO
+from pyro.infer.autoguide import AutoIAFNormal, AutoMultivariateNormal, AutoNormal
+from pyro.nn import PyroModule, PyroParam
+from torch import Tensor
+
+from .guide import INIT_STREAM
+from .rng import task_normal
+from .target import SiteInfo, inspect_site
+
+__all__ = ["SVI_GUIDES", "GradientGMMGuide", "SVIRunner", "StratifiedMixture", "sample_guide_site"]
+
+SVI_GUIDES = ("AutoNormal", "AutoMultivariateNormal", "AutoIAFNormal", "GMMGradient")
+COMPONENT_PLATE = "_gmm_components"
+
+
+class StratifiedMixture(TorchDistribution):
+    """One reparameterised sample per component, scored by the mixture density.
+
+    ``batch_shape [K, B]``, ``event_shape [d]``: ``rsample()[k, b] ~ N(μ_bk, Σ_bk)`` and
+    ``log_prob(z)[k, b] = log Σ_j w_bj N(z_kb; μ_bj, Σ_bj)``.
+    """
+
+    arg_constraints: dict = {}
+    has_rsample = True
+
+    def __init__(self, logits: Tensor, loc: Tensor, scale_tril: Tensor, validate_args: bool | None = None):
+        self.logits, self.loc, self.scale_tril = logits, loc, scale_tril
+        B, K, d = loc.shape
+        super().__init__(torch.Size([K, B]), torch.Size([d]), validate_args=False)
+
+    def rsample(self, sample_shape: torch.Size = torch.Size()) -> Tensor:  # noqa: B008
+        eps = torch.randn(*sample_shape, *self.loc.shape, dtype=self.loc.dtype)
+        z = self.loc + (self.scale_tril @ eps.unsqueeze(-1)).squeeze(-1)  # [..., B, K, d]
+        return z.transpose(-2, -3)
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        comps = dist.MultivariateNormal(self.loc, scale_tril=self.scale_tril)
+        comp_lp = comps.log_prob(value.unsqueeze(-2))  # [..., K, B, K']
+        return torch.logsumexp(torch.log_softmax(self.logits, -1) + comp_lp, dim=-1)
+
+    def expand(self, batch_shape: torch.Size, _instance: Any = None) -> TorchDistribution:
+        if tuple(batch_shape) != tuple(self.batch_shape):
+            raise NotImplementedError("StratifiedMixture cannot be expanded (no vectorised particles)")
+        return self
+
+
+class GradientGMMGuide(PyroModule):
+    """K full-covariance Gaussians per task, trained by gradient of the stratified mixture ELBO."""
+
+    def __init__(self, info: SiteInfo, num_components: int = 3, seed: int = 0, name: str = "GradientGMMGuide"):
+        super().__init__(name=name)
+        self.info = info
+        B, K, d = info.num_tasks, num_components, info.dim
+        means = task_normal(seed, torch.arange(B), torch.zeros(B, dtype=torch.long), INIT_STREAM, (K, d))
+        self.logits = PyroParam(torch.zeros(B, K, dtype=info.dtype))
+        self.loc = PyroParam(means.to(info.dtype))
+        self.scale_tril = PyroParam(
+            torch.eye(d, dtype=info.dtype).expand(B, K, d, d).clone(), constraint=constraints.lower_cholesky
+        )
+
+    def weights_kb(self) -> Tensor:
+        """Component weights arranged ``[K, B]`` (the ``poutine.scale`` of the stratified ELBO)."""
+        return torch.softmax(self.logits, -1).T
+
+    def forward(self, *args: Any, **kwargs: Any) -> Tensor:
+        info = self.info
+        K = self.logits.shape[-1]
+        with poutine.scale(scale=self.weights_kb()), pyro.plate(COMPONENT_PLATE, K, dim=-2):
+            with pyro.plate(info.plate_name, info.num_tasks, dim=-1):
+                return pyro.sample(info.site, StratifiedMixture(self.logits, self.loc, self.scale_tril))
+
+    def mixture(self) -> dist.Distribution:
+        """The fitted mixture, ``batch_shape [B]``, ``event_shape [d]`` (detached)."""
+        return dist.MixtureSameFamily(
+            dist.Categorical(logits=self.logits.detach().double()),
+            dist.MultivariateNormal(self.loc.detach().double(), scale_tril=self.scale_tril.detach().double()),
+        )
+
+
+def _clear_param_store(prefix: str) -> None:
+    store = pyro.get_param_store()
+    for key in [k for k in store.keys() if k.startswith(prefix)]:
+        try:
+            del store[key]
+        except KeyError:  # a PyroModule may have swapped the tensor behind the store's reverse map
+            store._params.pop(key, None)
+            store._constraints.pop(key, None)
+
+
+def sample_guide_site(guide: Callable[..., Any], args: tuple, kwargs: dict, info: SiteInfo, n: int) -> Tensor:
+    """``n`` vectorised draws of the site from a guide, as ``[n, B, d]`` float64."""
+    with torch.no_grad(), poutine.block():
+        with pyro.plate("_eval_particles", n, dim=-(info.max_plate_nesting + 1)):
+            tr = poutine.trace(guide).get_trace(*args, **kwargs)
+    return tr.nodes[info.site]["value"].reshape(n, info.num_tasks, info.dim).double()
+
+
+class SVIRunner:
+    """One SVI fit of the site, stepped from outside (the comparison times every ``step``)."""
+
+    _count = 0
+
+    def __init__(
+        self,
+        model: Callable[..., Any],
+        args: tuple,
+        kwargs: dict | None = None,
+        site: str = "z",
+        guide: str = "AutoMultivariateNormal",
+        lr: float = 0.02,
+        num_particles: int = 1,
+        num_components: int = 3,
+        seed: int = 0,
+        guide_kwargs: dict | None = None,
+    ) -> None:
+        if guide not in SVI_GUIDES:
+            raise ValueError(f"unknown SVI guide {guide!r}; choose from {SVI_GUIDES}")
+        self.name, self.args, self.kwargs = guide, tuple(args), dict(kwargs or {})
+        self.info = inspect_site(model, self.args, self.kwargs, site)
+        self.model = poutine.block(model, hide_types=["param"])
+        pyro.set_rng_seed(seed)
+        SVIRunner._count += 1
+        gk = dict(guide_kwargs or {})
+        if guide == "GMMGradient":
+            name = f"GradientGMMGuide_{SVIRunner._count}"
+            _clear_param_store(name)
+            self.guide: Any = GradientGMMGuide(self.info, num_components, seed, name=name)
+            K = num_components
+
+            def stratified_model(*a: Any, **k: Any) -> Any:
+                with poutine.scale(scale=self.guide.weights_kb()), pyro.plate(COMPONENT_PLATE, K, dim=-2):
+                    return self.model(*a, **k)
+
+            train_model, self.evals_per_step = stratified_model, K * num_particles * self.info.num_tasks
+        else:
+            cls = {"AutoNormal": AutoNormal, "AutoMultivariateNormal": AutoMultivariateNormal}.get(guide, AutoIAFNormal)
+            _clear_param_store(cls.__name__ + ".")
+            self.guide = cls(self.model, **gk)
+            previous = torch.get_default_dtype()
+            torch.set_default_dtype(self.info.dtype)  # lazily built networks (IAF) in the model's dtype
+            try:
+                with torch.no_grad(), poutine.block():
+                    self.guide(*self.args, **self.kwargs)
+            finally:
+                torch.set_default_dtype(previous)
+            train_model, self.evals_per_step = self.model, num_particles * self.info.num_tasks
+        elbo = Trace_ELBO(num_particles=num_particles, vectorize_particles=num_particles > 1,
+                          max_plate_nesting=self.info.max_plate_nesting + (guide == "GMMGradient"))
+        self.svi = SVI(train_model, self.guide, pyro.optim.Adam({"lr": lr}), elbo)
+        self.num_evals = 0
+        self.iterations = 0
+        self.last_loss = math.nan
+
+    def step(self) -> None:
+        self.last_loss = self.svi.step(*self.args, **self.kwargs)
+        self.num_evals += self.evals_per_step
+        self.iterations += 1
+
+    def samples(self, n: int) -> Tensor:
+        if self.name == "GMMGradient":
+            with torch.no_grad():
+                return self.guide.mixture().sample((n,))
+        return sample_guide_site(self.guide, self.args, self.kwargs, self.info, n)
+
+    def elbo(self, n: int = 64) -> float:
+        """Per-task ELBO estimate with ``n`` particles (mixture log q for the GMM guide)."""
+        with torch.no_grad():
+            if self.name == "GMMGradient":
+                from .target import PyroModelTarget
+
+                z = self.samples(n)
+                logp = PyroModelTarget(self.model, self.args, self.kwargs, self.info.site, info=self.info)
+                value = logp.log_density(z.to(self.info.dtype)).double() - self.guide.mixture().log_prob(z)
+                return float(value.mean(0).mean())
+            loss = Trace_ELBO(num_particles=n, vectorize_particles=True,
+                              max_plate_nesting=self.info.max_plate_nesting).loss(
+                self.model, self.guide, *self.args, **self.kwargs)
+            return -loss / self.info.num_tasks

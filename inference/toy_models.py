@@ -1,0 +1,157 @@
+r"""Small Pyro models with known posteriors, for tests, the benchmark and the README example.
+
+* :func:`make_linear_gaussian` — :math:`z_b\sim\mathcal N(0,I_d)`, :math:`y_b\sim\mathcal N(A_b z_b,\sigma^2 I_m)`,
+  posterior :math:`\Lambda_b = I + A_b^\top A_b/\sigma^2`, :math:`\mu_b = \Lambda_b^{-1}A_b^\top y_b/\sigma^2`,
+  evidence :math:`y_b\sim\mathcal N(0, A_bA_b^\top+\sigma^2 I)`. A task with ``mask[b] = False`` has no
+  context, so its posterior is the prior. ``spectrum`` prescribes the posterior precision eigenvalues
+  (peaked / ill-conditioned cases).
+* :func:`make_bimodal` — :math:`y^{sq}_b\sim\mathcal N(z_{b1}^2, \sigma_{sq}^2)` plus linear-Gaussian
+  observations of :math:`z_{b,2:d}`; the posterior factorises into a symmetric bimodal marginal of
+  :math:`z_1` (computed on a grid) and a Gaussian over the rest.
+
+Both models put the task plate at dim -1 and broadcast over leading sample dims of ``z``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import pyro
+import pyro.distributions as dist
+import pyro.poutine as poutine
+import torch
+from torch import Tensor
+
+__all__ = ["ToyProblem", "bimodal_model", "linear_gaussian_model", "make_bimodal", "make_linear_gaussian"]
+
+
+def linear_gaussian_model(A: Tensor, y: Tensor, sigma: float, mask: Tensor | None = None) -> Tensor:
+    """``z ~ N(0, I)`` per task, ``y ~ N(A z, σ² I)`` (masked tasks have no likelihood)."""
+    B, _, d = A.shape
+    with pyro.plate("tasks", B, dim=-1):
+        z = pyro.sample("z", dist.Normal(A.new_zeros(d), 1.0).to_event(1))
+        mean = (A @ z.unsqueeze(-1)).squeeze(-1)
+        with poutine.mask(mask=mask if mask is not None else True):
+            pyro.sample("y", dist.Normal(mean, sigma).to_event(1), obs=y)
+    return z
+
+
+def bimodal_model(y_sq: Tensor, A: Tensor, y_lin: Tensor, sigma_sq: float, sigma_lin: float) -> Tensor:
+    """``z ~ N(0, I)``, ``y_sq ~ N(z_1², σ_sq²)``, ``y_lin ~ N(A z_{2:}, σ_lin² I)``."""
+    B, _, d1 = A.shape
+    with pyro.plate("tasks", B, dim=-1):
+        z = pyro.sample("z", dist.Normal(A.new_zeros(d1 + 1), 1.0).to_event(1))
+        pyro.sample("y_sq", dist.Normal(z[..., 0] ** 2, sigma_sq), obs=y_sq)
+        mean = (A @ z[..., 1:].unsqueeze(-1)).squeeze(-1)
+        pyro.sample("y_lin", dist.Normal(mean, sigma_lin).to_event(1), obs=y_lin)
+    return z
+
+
+@dataclass
+class ToyProblem:
+    """A model, its arguments and the exact posterior (moments, a sampler, log evidence if known)."""
+
+    model: Callable[..., Tensor]
+    args: tuple
+    mean: Tensor  # [B, d] float64
+    cov: Tensor  # [B, d, d] float64
+    sampler: Callable[[int, int], Tensor] = field(repr=False)
+    log_evidence: Tensor | None = None  # [B]
+
+    def exact_samples(self, num_samples: int, seed: int = 0) -> Tensor:
+        """``[n, B, d]`` float64 samples of the exact posterior."""
+        return self.sampler(num_samples, seed)
+
+
+def _gaussian_sampler(mean: Tensor, cov: Tensor) -> Callable[[int, int], Tensor]:
+    L = torch.linalg.cholesky(cov)
+
+    def sampler(n: int, seed: int) -> Tensor:
+        g = torch.Generator().manual_seed(seed)
+        eps = torch.randn(n, *mean.shape, dtype=torch.float64, generator=g)
+        return mean + (L @ eps.unsqueeze(-1)).squeeze(-1)
+
+    return sampler
+
+
+def _gaussian_posterior(A: Tensor, y: Tensor, sigma: float, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    A, y = A.double(), y.double()
+    m = mask.double()[:, None, None]
+    d = A.shape[-1]
+    prec = torch.eye(d, dtype=torch.float64) + m * (A.transpose(-1, -2) @ A) / sigma**2
+    cov = torch.linalg.inv(prec)
+    cov = 0.5 * (cov + cov.transpose(-1, -2))
+    mean = (cov @ (m * A.transpose(-1, -2) @ y.unsqueeze(-1) / sigma**2)).squeeze(-1)
+    marg = dist.MultivariateNormal(
+        torch.zeros_like(y), A @ A.transpose(-1, -2) + sigma**2 * torch.eye(A.shape[1], dtype=torch.float64)
+    )
+    return mean, cov, marg.log_prob(y) * mask.double()
+
+
+def make_linear_gaussian(
+    num_tasks: int = 64,
+    dim: int = 8,
+    num_obs: int = 8,
+    sigma: float = 0.5,
+    seed: int = 0,
+    dtype: torch.dtype = torch.float64,
+    spectrum: Tensor | None = None,
+    mask: Tensor | None = None,
+) -> ToyProblem:
+    """The linear-Gaussian problem; ``spectrum [d]`` (≥ 1) fixes the posterior precision eigenvalues."""
+    g = torch.Generator().manual_seed(seed)
+    B, d = num_tasks, dim
+    if spectrum is not None:
+        Q, _ = torch.linalg.qr(torch.randn(B, d, d, dtype=torch.float64, generator=g))
+        A = torch.sqrt(spectrum.double().clamp(min=1.0) - 1.0)[:, None] * Q.transpose(-1, -2) * sigma
+    else:
+        A = torch.randn(B, num_obs, d, dtype=torch.float64, generator=g) / math.sqrt(d)
+    z_true = torch.randn(B, d, dtype=torch.float64, generator=g)
+    y = (A @ z_true.unsqueeze(-1)).squeeze(-1) + sigma * torch.randn(B, A.shape[1], dtype=torch.float64, generator=g)
+    mask = torch.ones(B, dtype=torch.bool) if mask is None else mask
+    mean, cov, log_ev = _gaussian_posterior(A, y, sigma, mask)
+    args = (A.to(dtype), y.to(dtype), sigma, mask)
+    return ToyProblem(linear_gaussian_model, args, mean, cov, _gaussian_sampler(mean, cov), log_ev)
+
+
+def make_bimodal(
+    num_tasks: int = 16,
+    dim: int = 8,
+    sigma_sq: float = 0.3,
+    sigma_lin: float = 0.5,
+    y_sq: float = 1.0,
+    seed: int = 0,
+    dtype: torch.dtype = torch.float64,
+    grid_size: int = 20001,
+) -> ToyProblem:
+    """Bimodal problem: ``z_1`` has two symmetric modes near ±sqrt(y_sq); the rest is linear-Gaussian."""
+    g = torch.Generator().manual_seed(seed)
+    B, d1 = num_tasks, dim - 1
+    A = torch.randn(B, d1, d1, dtype=torch.float64, generator=g) / math.sqrt(d1)
+    z_true = torch.randn(B, d1, dtype=torch.float64, generator=g)
+    y_lin = (A @ z_true.unsqueeze(-1)).squeeze(-1) + sigma_lin * torch.randn(B, d1, dtype=torch.float64, generator=g)
+    y1 = torch.full((B,), float(y_sq), dtype=torch.float64)
+    mean_r, cov_r, _ = _gaussian_posterior(A, y_lin, sigma_lin, torch.ones(B, dtype=torch.bool))
+    grid = torch.linspace(-6, 6, grid_size, dtype=torch.float64)
+    logp1 = -0.5 * grid**2 - 0.5 * ((y1[:, None] - grid**2) / sigma_sq) ** 2  # [B, G]
+    p1 = torch.softmax(logp1, dim=-1)
+    var1 = (p1 * grid**2).sum(-1)
+    mean = torch.cat([torch.zeros(B, 1, dtype=torch.float64), mean_r], dim=-1)
+    cov = torch.zeros(B, dim, dim, dtype=torch.float64)
+    cov[:, 0, 0] = var1
+    cov[:, 1:, 1:] = cov_r
+    cdf = torch.cumsum(p1, dim=-1)
+    rest = _gaussian_sampler(mean_r, cov_r)
+
+    def sampler(n: int, seed: int) -> Tensor:
+        gen = torch.Generator().manual_seed(seed)
+        u = torch.rand(B, n, dtype=torch.float64, generator=gen)
+        idx = torch.searchsorted(cdf, u).clamp(max=grid_size - 1)
+        jitter = (torch.rand(B, n, dtype=torch.float64, generator=gen) - 0.5) * (grid[1] - grid[0])
+        z1 = (grid[idx] + jitter).T.unsqueeze(-1)  # [n, B, 1]
+        return torch.cat([z1, rest(n, seed + 1)], dim=-1)
+
+    args = (y1.to(dtype), A.to(dtype), y_lin.to(dtype), sigma_sq, sigma_lin)
+    return ToyProblem(bimodal_model, args, mean, cov, sampler, None)

@@ -1,0 +1,170 @@
+"""The Pyro model (SPEC §5): site shapes, vectorised samples, encoder reuse, gradients, Chamfer, bad input."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+
+import pyro
+import pyro.distributions as dist
+import pytest
+import torch
+from fakes import fake_plate
+from pyro import poutine
+from pyro.infer import Predictive, Trace_ELBO
+
+from ltsgns_pyro.data.tasks import TaskSet
+from ltsgns_pyro.graph import AnchorGraphBuilder
+from ltsgns_pyro.likelihood import chamfer_distance
+from ltsgns_pyro.model import LTSGNS, ModelConfig
+
+SMALL = ModelConfig(latent=16, num_blocks=2, repeats=1, decoder_hidden=16)
+
+
+def make(context="mesh", dtype=torch.float32, config=SMALL, steps=12, n=3):
+    torch.manual_seed(0)
+    ts = TaskSet(
+        [fake_plate(s, steps=steps) for s in range(n)],
+        AnchorGraphBuilder.for_task("plate", 2),
+        context=context,
+        dtype=dtype,
+        num_points=40,
+    )
+    model = LTSGNS(ts.graphs.spec, config).to(dtype)
+    return ts, model
+
+
+def site_shapes(model, batch, samples=None):
+    if samples is None:
+        tr = poutine.trace(model).get_trace(batch)
+    else:
+        with pyro.plate("samples", samples, dim=-2):
+            tr = poutine.trace(model).get_trace(batch)
+    tr.compute_log_prob()
+    return {k: tuple(s["log_prob"].shape) for k, s in tr.nodes.items() if s["type"] == "sample" and k != "tasks"}
+
+
+@pytest.mark.parametrize("context", ["mesh", "pointcloud"])
+def test_trace_shapes_with_and_without_samples(context):
+    ts, model = make(context)
+    batch = next(ts.test_batches(4))
+    assert site_shapes(model, batch) == {"z": (3,), "context": (3,)}
+    assert site_shapes(model, batch, samples=5) == {"z": (5, 3), "context": (5, 3)}
+
+
+def test_target_reuses_encoder_and_matches_the_trace():
+    ts, model = make()
+    batch = next(ts.test_batches(5))
+    z = torch.randn(7, 3, 8)
+    calls = []
+    hook = model.encoder.register_forward_hook(lambda *a: calls.append(1))
+    f = model.target(batch)
+    lp = torch.stack([f(z), f(z)])
+    hook.remove()
+    assert len(calls) == 1  # encoder ran once for two evaluations of 7 x 3 latents
+    with pyro.plate("samples", 7, dim=-2):
+        tr = poutine.trace(poutine.condition(model, data={"z": z})).get_trace(batch)
+    tr.compute_log_prob()
+    joint = tr.nodes["z"]["log_prob"] + tr.nodes["context"]["log_prob"]
+    torch.testing.assert_close(lp[0], joint, rtol=1e-5, atol=1e-3)
+    torch.testing.assert_close(lp[0], lp[1])
+
+
+def test_prediction_starts_at_the_anchor_state():
+    ts, model = make()
+    batch = next(ts.test_batches(3))
+    pred = model.predict(batch, torch.randn(2, 3, 8))
+    assert pred.shape == (2, 3, ts.num_steps + 1, 16, 2)
+    torch.testing.assert_close(pred[:, :, 0], batch.anchor_pos.expand(2, -1, -1, -1), atol=1e-6, rtol=0)
+
+
+def test_gradcheck_wrt_z_and_a_parameter():
+    ts, model = make(dtype=torch.float64)
+    batch = next(ts.test_batches(3))
+    z = torch.randn(2, 3, 8, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda z: model.target(batch, sigma=1.0)(z), (z,), eps=1e-6, atol=1e-5)
+    name = "decoder.first.weight"
+    p0 = dict(model.named_parameters())[name].detach().clone().requires_grad_(True)
+
+    class LogLik(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, z):
+            return self.m.log_likelihood(batch, z, sigma=1.0)
+
+    wrapper = LogLik(model)
+
+    def ll_of_param(p):
+        return torch.func.functional_call(wrapper, {"m." + name: p}, (z.detach(),))
+
+    assert torch.autograd.gradcheck(ll_of_param, (p0,), eps=1e-6, atol=1e-5)
+
+
+def test_predictive_and_elbo_with_a_simple_guide():
+    ts, model = make()
+    batch = next(ts.test_batches(2))
+
+    def guide(batch, encoding=None):
+        loc = pyro.param("loc", torch.zeros(batch.num_tasks, 8))
+        with pyro.plate("tasks", batch.num_tasks, dim=-1):
+            pyro.sample("z", dist.Normal(loc, 0.1).to_event(1))
+
+    pyro.clear_param_store()
+    out = Predictive(model, guide=guide, num_samples=4, return_sites=["z"])(batch)
+    assert out["z"].shape == (4, 3, 8)
+    loss = Trace_ELBO().differentiable_loss(model, guide, batch)
+    assert torch.isfinite(loss)
+
+
+def test_empty_context_is_prior_only():
+    ts, model = make()
+    batch = next(ts.test_batches(0))
+    assert site_shapes(model, batch) == {"z": (3,)}
+    z = torch.randn(4, 3, 8)
+    torch.testing.assert_close(model.target(batch)(z), dist.Normal(0, 1).log_prob(z).sum(-1))
+
+
+def test_gmm_prior_option():
+    ts, model = make(config=replace(SMALL, prior="gmm"))
+    batch = next(ts.test_batches(2))
+    assert site_shapes(model, batch, samples=3) == {"z": (3, 3), "context": (3, 3)}
+    with pytest.raises(ValueError, match="ModelConfig.prior"):
+        ModelConfig(prior="laplace")
+
+
+def test_chamfer_equals_brute_force_and_handles_padding():
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.randn(4, 5, 2, generator=g), torch.randn(4, 7, 2, generator=g)
+    mask = torch.ones(4, 7, dtype=torch.bool)
+    mask[1, 4:] = False
+    mask[2] = False
+    got = chamfer_distance(a, b, mask)
+    for i in range(4):
+        real = [j for j in range(7) if mask[i, j]]
+        if not real:
+            assert got[i] == 0
+            continue
+        d = lambda p, q: float(((p - q) ** 2).sum())  # noqa: E731
+        t1 = sum(min(d(a[i, k], b[i, j]) for j in real) for k in range(5)) / 5
+        t2 = sum(min(d(a[i, k], b[i, j]) for k in range(5)) for j in real) / len(real)
+        assert abs(float(got[i]) - (t1 + t2)) < 1e-5
+    x = a.clone().requires_grad_(True)
+    chamfer_distance(x, b, mask).sum().backward()
+    assert torch.isfinite(x.grad).all()
+    assert list(itertools.chain(x.grad[2].flatten().tolist())) == [0.0] * 10  # empty cloud: no gradient
+
+
+def test_bad_input_is_named():
+    ts, model = make()
+    batch = next(ts.test_batches(3))
+    bad = replace(batch, anchor_pos=batch.anchor_pos[:, :-1])
+    with pytest.raises(ValueError, match="mesh node counts"):
+        model.encode(bad)
+    bad = replace(batch, anchor_pos=batch.anchor_pos * float("nan"))
+    with pytest.raises(ValueError, match="anchor_pos: contains NaN"):
+        model.encode(bad)
+    bad = replace(batch, context_times=batch.context_times + 1.0)
+    with pytest.raises(ValueError, match="context_times: must lie in"):
+        model.log_likelihood(bad, torch.zeros(3, 8))
