@@ -56,10 +56,11 @@ class StratifiedMixture(TorchDistribution):
     def __init__(self, logits: Tensor, loc: Tensor, scale_tril: Tensor, validate_args: bool | None = None):
         self.logits, self.loc, self.scale_tril = logits, loc, scale_tril
         B, K, d = loc.shape
+        self._extra = torch.Size()
         super().__init__(torch.Size([K, B]), torch.Size([d]), validate_args=False)
 
     def rsample(self, sample_shape: torch.Size = torch.Size()) -> Tensor:  # noqa: B008
-        eps = torch.randn(*sample_shape, *self.loc.shape, dtype=self.loc.dtype)
+        eps = torch.randn(*sample_shape, *self._extra, *self.loc.shape, dtype=self.loc.dtype)
         z = self.loc + (self.scale_tril @ eps.unsqueeze(-1)).squeeze(-1)  # [..., B, K, d]
         return z.transpose(-2, -3)
 
@@ -69,9 +70,14 @@ class StratifiedMixture(TorchDistribution):
         return torch.logsumexp(torch.log_softmax(self.logits, -1) + comp_lp, dim=-1)
 
     def expand(self, batch_shape: torch.Size, _instance: Any = None) -> TorchDistribution:
-        if tuple(batch_shape) != tuple(self.batch_shape):
-            raise NotImplementedError("StratifiedMixture cannot be expanded (no vectorised particles)")
-        return self
+        """Extra leading batch dims (e.g. vectorised ELBO particles) give independent draws."""
+        batch_shape = torch.Size(batch_shape)
+        if batch_shape[-2:] != self.batch_shape[-2:]:
+            raise ValueError(f"cannot expand StratifiedMixture{list(self.batch_shape)} to {list(batch_shape)}")
+        new = StratifiedMixture(self.logits, self.loc, self.scale_tril)
+        new._extra = batch_shape[:-2]
+        TorchDistribution.__init__(new, batch_shape, self.event_shape, validate_args=False)
+        return new
 
 
 class GradientGMMGuide(PyroModule):

@@ -86,15 +86,15 @@ def inspect_site(model: Callable[..., Any], args: tuple, kwargs: dict, site: str
         raise ValueError(f"site {site!r} is observed in the model; the guide needs a latent site")
     fn = node["fn"]
     event, batch = tuple(fn.event_shape), tuple(fn.batch_shape)
+    plates = [f for f in node["cond_indep_stack"] if f.vectorized and f.dim == -1]
+    if not plates:
+        raise ValueError(f"site {site!r} must lie inside a task plate at dim -1 (pyro.plate(..., dim=-1))")
     if len(event) != 1 or len(batch) != 1:
         raise ValueError(
             f"site {site!r} must be a vector per task: event_shape [d] under a task plate with batch_shape "
             f"[B] (e.g. Normal(0, 1).expand([d]).to_event(1) inside pyro.plate('tasks', B)); got "
             f"event_shape {list(event)}, batch_shape {list(batch)}"
         )
-    plates = [f for f in node["cond_indep_stack"] if f.vectorized and f.dim == -1]
-    if not plates:
-        raise ValueError(f"site {site!r} must lie inside a task plate at dim -1 (pyro.plate(..., dim=-1))")
     plate = plates[0]
     if plate.size != batch[0]:
         raise ValueError(f"site {site!r} has batch size {batch[0]} but its plate {plate.name!r} has {plate.size}")

@@ -99,12 +99,18 @@ def make_linear_gaussian(
     dtype: torch.dtype = torch.float64,
     spectrum: Tensor | None = None,
     mask: Tensor | None = None,
+    rotate: bool = True,
 ) -> ToyProblem:
-    """The linear-Gaussian problem; ``spectrum [d]`` (≥ 1) fixes the posterior precision eigenvalues."""
+    """The linear-Gaussian problem; ``spectrum [d]`` (≥ 1) fixes the posterior precision eigenvalues.
+
+    With a ``spectrum`` the eigenvectors are random rotations (``rotate=True``) or the axes (``False``,
+    a diagonal posterior).
+    """
     g = torch.Generator().manual_seed(seed)
     B, d = num_tasks, dim
     if spectrum is not None:
         Q, _ = torch.linalg.qr(torch.randn(B, d, d, dtype=torch.float64, generator=g))
+        Q = Q if rotate else torch.eye(d, dtype=torch.float64).expand(B, d, d)
         A = torch.sqrt(spectrum.double().clamp(min=1.0) - 1.0)[:, None] * Q.transpose(-1, -2) * sigma
     else:
         A = torch.randn(B, num_obs, d, dtype=torch.float64, generator=g) / math.sqrt(d)

@@ -11,15 +11,6 @@ F64 = torch.float64
 S, B, N, D, H, Z = 3, 2, 5, 2, 16, 8
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """Tiny tensors: single-threaded (see tests/test_mpn.py)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def make_decoder(**kw) -> NodeDecoder:
     torch.manual_seed(0)
     return NodeDecoder(**{"latent": H, "z_dim": Z, "hidden": 32, "out_dim": D, **kw}).double()

@@ -11,16 +11,6 @@ from ltsgns_pyro.nn import MessagePassingNetwork, inverse_in_degree, scatter_mea
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """Tiny tensors: run single-threaded. With the CPU shared by other processes, OpenMP's default
-    spin-waiting made a 2-thread forward+backward here ~200x slower (8 s instead of 0.04 s)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def random_graph(n: int, e: int, fn: int, fe: int, seed: int, dtype: torch.dtype = torch.float32):
     """Random directed graph; the last node has outgoing edges only (no incoming ones)."""
     g = torch.Generator().manual_seed(seed)

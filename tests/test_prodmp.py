@@ -13,16 +13,6 @@ from ltsgns_pyro.nn import ProDMP, rk4_prodmp, tau_from_logit
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """Tiny tensors: run single-threaded. With the CPU shared by other processes, OpenMP's default
-    spin-waiting made a 2-thread forward+backward here ~200x slower (8 s instead of 0.04 s)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def prodmp() -> ProDMP:
     return ProDMP()

@@ -14,7 +14,8 @@ parameters
 the target — and a larger :math:`\eta` is a smaller step (:math:`\eta\to\infty` keeps the component).
 The smallest feasible :math:`\eta` is found by a vectorised bisection on :math:`\log\eta\in[0,\log\eta_{max}]`;
 a candidate is feasible when :math:`\Lambda'` is positive definite (``torch.linalg.cholesky_ex`` info 0),
-every number is finite and :math:`\mathrm{KL}(\mathcal N'\|\mathcal N)\le\varepsilon`. If :math:`\eta=1` is
+the resulting covariance :math:`L'L'^\top` factorises too (a numerical guard against near-singular
+steps that an unbounded ε would allow), every number is finite and :math:`\mathrm{KL}(\mathcal N'\|\mathcal N)\le\varepsilon`. If :math:`\eta=1` is
 feasible it is taken; if not even :math:`\eta_{max}` is, the component is kept bit-identical.
 """
 
@@ -52,7 +53,9 @@ def _candidate(
     mean = (L @ (L.transpose(-1, -2) @ new_h.unsqueeze(-1))).squeeze(-1)
     kl = gaussian_kl(mean, L, old.means, old.chol)
     finite = torch.isfinite(kl) & torch.isfinite(mean).all(-1) & torch.isfinite(L).all(-1).all(-1)
-    feasible = (info == 0) & finite & (kl <= eps)
+    # numerical guard: the new covariance L L^T must itself factorise (rules out near-singular steps)
+    cov_info = torch.linalg.cholesky_ex(torch.where(finite[..., None, None], L @ L.transpose(-1, -2), prec))[1]
+    feasible = (info == 0) & (cov_info == 0) & finite & (kl <= eps)
     return mean, L, kl, feasible
 
 

@@ -27,7 +27,8 @@ is the initial velocity in trajectory time units (default 0).
 
 ``Phi`` is precomputed once in float64 on a dense grid ``s in [0, duration / tau_min]`` (trapezoidal
 quadrature of the convolution by FFT) and queried by linear interpolation; ``xi1``/``xi2`` are analytic.
-Queries with ``s`` beyond the grid (``tau < tau_min``) are clamped to its end.
+``positions`` clamps ``s`` to ``[0, s_max]``: before ``t = 0`` the trajectory is ``y_b``, beyond the grid
+(``t > duration`` or ``tau < tau_min``) it holds its value at ``s_max`` (where ``xi1, xi2 ~ e^{-41}``).
 """
 
 from __future__ import annotations
@@ -138,7 +139,8 @@ class ProDMP(nn.Module):
 
         Args:
             weights: ``[..., W]``; goal, tau, y0 (and dy0, velocity dy/dt at t = 0, default 0): ``[...]``.
-            times: ``[..., Q]`` or ``[Q]`` in trajectory time units.
+            times: ``[..., Q]`` or ``[Q]`` in trajectory time units; ``s = t / tau`` is clamped to
+                ``[0, s_max]`` (see the module docstring).
 
         All leading dims broadcast. The basis is evaluated on ``broadcast(tau[..., None], times)`` only,
         so give tau a singleton DOF dim (e.g. ``[N, 1]`` against weights ``[N, D, W]``) to share it.
@@ -146,7 +148,7 @@ class ProDMP(nn.Module):
         """
         if weights.shape[-1] != self.num_basis:
             raise ValueError(f"weights must end with {self.num_basis} basis weights, got {tuple(weights.shape)}")
-        s = times / tau.unsqueeze(-1)  # [..., Q]
+        s = (times / tau.unsqueeze(-1)).clamp(0.0, self.s_max)  # [..., Q]
         forced = (self.weight_basis(s) @ weights.unsqueeze(-1)).squeeze(-1)  # [..., Q]
         xi1, xi2 = self.homogeneous(s)
         y0_, g_ = y0.unsqueeze(-1), goal.unsqueeze(-1)

@@ -9,8 +9,10 @@ Design (documented choices where SPEC §1 leaves room):
   :func:`grid_triangles` (which coincide with the Kuhn split's in-plane face diagonals) and 1008 edges.
 * Gripper: one of the 19 top nodes, ``i ~ U{0..18}``; the kinematic patch is that node and its top-row
   neighbours (``i−1, i, i+1`` clipped to the row), both layers. It moves at constant speed
-  ``0.03 m/s`` (``3e-4 m`` per frame, 3 cm over the trajectory) in a random in-plane direction
-  ``θ ~ U[0, 2π)``. The recorded gripper position ``[T+1, 1, 3]`` is the mid-point of the gripped node.
+  ``0.02 m/s`` (``2e-4 m`` per frame, 2 cm over the trajectory) in a random in-plane direction
+  ``θ ~ U[0, 2π)``. Pushing down compresses the flap, which then buckles out of its plane (several cm),
+  so the motion is genuinely 3D. At 0.03 m/s, 4 of 150 trajectories (ν = 0.49, downward pushes) inverted
+  an element late in the trajectory; at 0.02 m/s none of the swept seeds did. The recorded gripper position ``[T+1, 1, 3]`` is the mid-point of the gripped node.
 * Material: ν from {−0.9, 0, 0.49} with E = 10 k, 80 k, 30 kPa; for continuous ν, E is interpolated
   piecewise-linearly between those three points. Rayleigh α = β = 0.1; frame ``dt = 0.01 s``.
 * Frame 0 is the quasi-static gravity-loaded state with the gripper holding its node (``settle``).
@@ -30,7 +32,7 @@ N_SIDE = 19
 WIDTH = HEIGHT = 0.1
 THICKNESS = 0.005
 DENSITY = 1000.0
-GRIPPER_SPEED = 0.03  # m/s
+GRIPPER_SPEED = 0.02  # m/s
 TISSUE_DT = 0.01
 TISSUE_STEPS = 100
 TISSUE_E = (10e3, 80e3, 30e3)

@@ -1,0 +1,138 @@
+"""Benchmark of the LTS-GNS model on simulated plate and tissue graphs (issue: the generative model).
+
+Measured side by side in one run:
+
+1. ProDMP max abs error against a float64 RK4 integration of the same ODE (τ spread over [0.3, 3.3]).
+2. MPN forward+backward ms per graph with the split first edge layer vs the concatenation form (same
+   weights), on a batch of plate graphs and a batch of tissue graphs built from simulated trajectories.
+3. 32 target-density evaluations (log p̃ and ∇_z log p̃ for S samples per task) on one plate task batch,
+   reusing the encoder result (``model.target``) vs re-running the encoder for every evaluation.
+
+Usage: ``python benchmarks/bench_model.py [--quick] [--samples 32] [--threads N]``.
+Last line: ``prodmp_max_err=E concat_speedup=X cache_speedup=Y plate_ms_per_graph=Z``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # spinning OpenMP threads distort timings on shared CPUs
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
+from ltsgns_pyro.data.tasks import TaskSet  # noqa: E402
+from ltsgns_pyro.graph import AnchorGraphBuilder, batch_graphs  # noqa: E402
+from ltsgns_pyro.model import LTSGNS, ModelConfig  # noqa: E402
+from ltsgns_pyro.nn import MessagePassingNetwork, ProDMP, rk4_prodmp  # noqa: E402
+from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
+
+
+def prodmp_error(num_systems: int, num_steps: int) -> float:
+    torch.manual_seed(0)
+    p = ProDMP()
+    f64 = torch.float64
+    w = 3 * torch.randn(num_systems, p.num_basis, dtype=f64)
+    g, y0, dy0 = (torch.randn(num_systems, dtype=f64) for _ in range(3))
+    tau = torch.linspace(0.3, 3.3, num_systems, dtype=f64)
+    times, ref = rk4_prodmp(p, w, g, tau, y0, dy0, num_steps=num_steps)
+    err = (p.positions(w, g, tau, y0, times, dy0) - ref).abs().max().item()
+    print(f"ProDMP vs RK4: {num_systems} systems, {num_steps} RK4 steps, max abs error {err:.2e}")
+    return err
+
+
+def normalized(trajs):
+    norm = Normalization.fit(trajs)
+    return [norm.normalize(t) for t in trajs]
+
+
+def time_fwd_bwd(model, graph, split: bool) -> float:
+    model.split_first_layer = split
+    model.zero_grad(set_to_none=True)
+    t0 = time.perf_counter()
+    h = model(graph.node_features, graph.edge_features, graph.edge_index)
+    h.square().mean().backward()
+    return time.perf_counter() - t0
+
+
+def mpn_split_vs_concat(name: str, graphs, repeats: int) -> tuple[float, float]:
+    g = batch_graphs(graphs)
+    torch.manual_seed(0)
+    mpn = MessagePassingNetwork(g.node_features.shape[1], g.edge_features.shape[1], latent=128, repeats=2)
+    for split in (True, False):
+        time_fwd_bwd(mpn, g, split)
+    ts = {True: [], False: []}
+    for _ in range(repeats):
+        for split in (True, False):  # interleaved, so drifts in machine load hit both alike
+            ts[split].append(time_fwd_bwd(mpn, g, split))
+    n = len(graphs)
+    split_ms, concat_ms = (1e3 * statistics.median(ts[s]) / n for s in (True, False))
+    print(
+        f"MPN {name}: {n} graphs, {g.node_features.shape[0] / n:.0f} nodes and {g.edge_index.shape[1] / n:.0f} "
+        f"directed edges per graph: split {split_ms:.2f} ms/graph, concat {concat_ms:.2f} ms/graph, "
+        f"speedup {concat_ms / split_ms:.2f}x"
+    )
+    return split_ms, concat_ms
+
+
+def cache_speedup(trajs, samples: int, evaluations: int, context: int) -> float:
+    ts = TaskSet(trajs, AnchorGraphBuilder.for_task("plate", 2))
+    batch = next(ts.test_batches(context, batch_size=len(trajs)))
+    torch.manual_seed(0)
+    model = LTSGNS(ts.graphs.spec, ModelConfig())
+    prior = model.prior()
+    z = torch.randn(samples, batch.num_tasks, 8, requires_grad=True)
+
+    def run(cached: bool) -> float:
+        t0 = time.perf_counter()
+        f = model.target(batch) if cached else None
+        for _ in range(evaluations):
+            lp = f(z) if cached else prior.log_prob(z) + model.log_likelihood(batch, z)
+            (grad,) = torch.autograd.grad(lp.sum(), z)
+        assert torch.isfinite(grad).all()
+        return time.perf_counter() - t0
+
+    run(True), run(False)  # warm-up
+    with_cache = statistics.median(run(True) for _ in range(3))
+    without = statistics.median(run(False) for _ in range(3))
+    print(
+        f"{evaluations} target evaluations (log p̃ + ∇z), {batch.num_tasks} plate tasks, C={context}, S={samples}: "
+        f"encoder reused {with_cache:.3f} s, re-encoded {without:.3f} s, speedup {without / with_cache:.2f}x"
+    )
+    return without / with_cache
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description="LTS-GNS model benchmark")
+    ap.add_argument("--quick", action="store_true", help="fewer graphs and repeats (< 60 s)")
+    ap.add_argument("--samples", type=int, default=32, help="z samples per task (S)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    err = prodmp_error(16 if args.quick else 64, 2000 if args.quick else 4000)
+    n_plate = 4 if args.quick else 8
+    plates = normalized([generate_plate(s) for s in range(n_plate)])
+    tissue = normalized([generate_tissue(0)])
+    repeats = 3 if args.quick else 7
+    pb = AnchorGraphBuilder.for_task("plate", 2)
+    tb = AnchorGraphBuilder.for_task("tissue", 3)
+    plate_graphs = [pb(t, a) for t in plates for a in np.linspace(0, 49, 32 // n_plate).astype(int)]
+    tissue_graphs = [tb(tissue[0], int(a)) for a in np.linspace(0, 99, 8 if args.quick else 16).astype(int)]
+    p_split, p_concat = mpn_split_vs_concat("plate", plate_graphs, repeats)
+    t_split, t_concat = mpn_split_vs_concat("tissue", tissue_graphs, repeats)
+    cache = cache_speedup(plates, args.samples, 32 if not args.quick else 8, context=10)
+    print(f"tissue split/concat speedup {t_concat / t_split:.2f}x")
+    print(
+        f"prodmp_max_err={err:.2e} concat_speedup={p_concat / p_split:.2f} cache_speedup={cache:.2f} "
+        f"plate_ms_per_graph={p_split:.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
