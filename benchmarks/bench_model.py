@@ -5,8 +5,9 @@ Measured side by side in one run:
 1. ProDMP max abs error against a float64 RK4 integration of the same ODE (τ spread over [0.3, 3.3]).
 2. MPN forward+backward ms per graph with the split first edge layer vs the concatenation form (same
    weights), on a batch of plate graphs and a batch of tissue graphs built from simulated trajectories.
-3. 32 target-density evaluations (log p̃ and ∇_z log p̃ for S samples per task) on one plate task batch,
-   reusing the encoder result (``model.target``) vs re-running the encoder for every evaluation.
+3. S = 32 target-density evaluations (log p̃ and ∇_z log p̃, one z per task each) on one plate task batch,
+   reusing the encoder result (``model.target``) vs re-running the encoder for every evaluation
+   (``cache_speedup``); also all S samples in one vectorised call, as inference runs it.
 
 Usage: ``python benchmarks/bench_model.py [--quick] [--samples 32] [--threads N]``.
 Last line: ``prodmp_max_err=E concat_speedup=X cache_speedup=Y plate_ms_per_graph=Z``.
@@ -79,31 +80,45 @@ def mpn_split_vs_concat(name: str, graphs, repeats: int) -> tuple[float, float]:
     return split_ms, concat_ms
 
 
-def cache_speedup(trajs, samples: int, evaluations: int, context: int) -> float:
+def cache_speedup(trajs, samples: int, context: int) -> float:
+    """S target evaluations (one z per task each) with and without reusing the encoder, plus one
+    vectorised call of all S samples; returns re-encoded / reused for the per-sample loop."""
     ts = TaskSet(trajs, AnchorGraphBuilder.for_task("plate", 2))
     batch = next(ts.test_batches(context, batch_size=len(trajs)))
     torch.manual_seed(0)
     model = LTSGNS(ts.graphs.spec, ModelConfig())
     prior = model.prior()
-    z = torch.randn(samples, batch.num_tasks, 8, requires_grad=True)
+    zs = torch.randn(samples, batch.num_tasks, 8, requires_grad=True)
 
-    def run(cached: bool) -> float:
+    def run(mode: str) -> float:
         t0 = time.perf_counter()
-        f = model.target(batch) if cached else None
-        for _ in range(evaluations):
-            lp = f(z) if cached else prior.log_prob(z) + model.log_likelihood(batch, z)
-            (grad,) = torch.autograd.grad(lp.sum(), z)
+        f = model.target(batch) if mode != "re-encoded" else None
+        if mode == "vectorised":
+            lp = f(zs)
+            (grad,) = torch.autograd.grad(lp.sum(), zs)
+        else:
+            for i in range(samples):
+                z = zs[i]
+                lp = f(z) if f is not None else prior.log_prob(z) + model.log_likelihood(batch, z)
+                (grad,) = torch.autograd.grad(lp.sum(), z)
         assert torch.isfinite(grad).all()
         return time.perf_counter() - t0
 
-    run(True), run(False)  # warm-up
-    with_cache = statistics.median(run(True) for _ in range(3))
-    without = statistics.median(run(False) for _ in range(3))
+    modes = ("re-encoded", "reused", "vectorised")
+    for m in modes:
+        run(m)  # warm-up
+    t = {m: [] for m in modes}
+    for _ in range(3):
+        for m in modes:  # interleaved
+            t[m].append(run(m))
+    t = {m: statistics.median(v) for m, v in t.items()}
     print(
-        f"{evaluations} target evaluations (log p̃ + ∇z), {batch.num_tasks} plate tasks, C={context}, S={samples}: "
-        f"encoder reused {with_cache:.3f} s, re-encoded {without:.3f} s, speedup {without / with_cache:.2f}x"
+        f"{samples} target evaluations (log p̃ + ∇z) of {batch.num_tasks} plate tasks, C={context}: "
+        f"one z per call re-encoding every call {t['re-encoded']:.3f} s, reusing the encoder {t['reused']:.3f} s "
+        f"({t['re-encoded'] / t['reused']:.2f}x); all {samples} in one vectorised call {t['vectorised']:.3f} s "
+        f"({t['re-encoded'] / t['vectorised']:.2f}x)"
     )
-    return without / with_cache
+    return t["re-encoded"] / t["reused"]
 
 
 def main() -> None:
@@ -126,7 +141,7 @@ def main() -> None:
     tissue_graphs = [tb(tissue[0], int(a)) for a in np.linspace(0, 99, 8 if args.quick else 16).astype(int)]
     p_split, p_concat = mpn_split_vs_concat("plate", plate_graphs, repeats)
     t_split, t_concat = mpn_split_vs_concat("tissue", tissue_graphs, repeats)
-    cache = cache_speedup(plates, args.samples, 32 if not args.quick else 8, context=10)
+    cache = cache_speedup(plates, args.samples, context=10)
     print(f"tissue split/concat speedup {t_concat / t_split:.2f}x")
     print(
         f"prodmp_max_err={err:.2e} concat_speedup={p_concat / p_split:.2f} cache_speedup={cache:.2f} "

@@ -24,7 +24,8 @@ Reference: a :class:`~inference.toy_models.ToyProblem` (exact moments and sample
 Each row: method, budget, iterations, wall_s, num_evals (target evaluations: (sample, task) pairs at
 which log p̃ and its gradient were computed), elbo (per task, NaN for NUTS) and the
 :func:`~inference.metrics.posterior_accuracy` fields. Saved as ``compare.csv`` and ``compare.png``
-(``accuracy_key`` against wall time, log-log) in ``out_dir``.
+(``accuracy_key`` against wall time, log-log) in ``out_dir``. ``extra_metrics(samples [n, B, d])``
+adds columns (e.g. the mass of each mode of a bimodal posterior).
 """
 
 from __future__ import annotations
@@ -101,9 +102,14 @@ def _reference(reference: Any, model: Callable[..., Any], args: tuple, kwargs: d
     raise TypeError(f"unsupported reference of type {type(reference).__name__}")
 
 
+_EXTRA: list[Callable[[Tensor], dict[str, float]] | None] = [None]
+
+
 def _evaluate(samples: Tensor, ref: tuple[Tensor, Tensor, Tensor | None]) -> dict[str, float]:
     out = posterior_accuracy(samples, *ref)
     out.setdefault("swd", math.nan)
+    if _EXTRA[0] is not None:
+        out.update(_EXTRA[0](samples))
     return out
 
 
@@ -121,6 +127,7 @@ def compare(
     elbo_particles: int = 32,
     method_options: dict[str, dict] | None = None,
     accuracy_key: str = "moment_err",
+    extra_metrics: Callable[[Tensor], dict[str, float]] | None = None,
     verbose: bool = False,
 ) -> list[dict[str, Any]]:
     """Run every method with the budgets and return (and save) the table of rows; see the module docstring."""
@@ -133,6 +140,7 @@ def compare(
     ref = _reference(reference, model, args, kwargs, site, opts.get("reference", {}), num_eval_samples)
     budgets = sorted(budgets)
     rows: list[dict[str, Any]] = []
+    _EXTRA[0] = extra_metrics
     for label in methods:
         name, options = label.split("@")[0], dict(opts.get(label, {}))
         if name.upper() == "NUTS":
@@ -190,9 +198,10 @@ def _run_nuts(label: str, model: Callable[..., Any], args: tuple, kwargs: dict, 
 
 
 def write_csv(rows: Sequence[dict[str, Any]], path: str | Path) -> None:
-    """Write rows with the columns :data:`ROW_FIELDS`."""
+    """Write rows with the columns :data:`ROW_FIELDS` plus any extra metrics."""
+    names = list(ROW_FIELDS) + [k for k in dict.fromkeys(k for r in rows for k in r) if k not in ROW_FIELDS]
     with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(ROW_FIELDS), extrasaction="ignore")
+        writer = csv.DictWriter(fh, fieldnames=names, restval="")
         writer.writeheader()
         writer.writerows(rows)
 

@@ -132,7 +132,7 @@ def test_tissue_trajectory_valid(tissue_run):
     vel = np.array([params["velocity_x"], params["velocity_y"], 0.0])
     np.testing.assert_allclose(res.positions[:, g], scene.nodes[g] + t[:, None, None] * vel, atol=1e-12)
     moved = np.linalg.norm(res.positions[-1] - res.positions[0], axis=1)
-    assert moved.max() > 0.025  # large deformation (3 cm gripper travel)
+    assert moved.max() > 0.015  # large deformation (2 cm gripper travel)
 
 
 def test_tissue_generator_deterministic_and_shaped():

@@ -112,14 +112,25 @@ class ProDMP(nn.Module):
     def weight_basis(self, s: torch.Tensor) -> torch.Tensor:
         """``Phi(s)`` -> ``[..., W]`` by linear interpolation of the float64 grid (auto-scaled if enabled).
 
-        Differentiable w.r.t. ``s`` (slope of the grid segment); ``s`` is clamped to ``[0, s_max]``.
+        Differentiable w.r.t. ``s`` (slope of the grid segment); ``s`` is clamped to ``[0, s_max]``. One
+        gather per query from the table ``[Phi(s_n), Phi(s_{n+1}) - Phi(s_n)]`` (see ``_segments``).
         """
-        grid = self.phi_grid.to(s.dtype)
+        seg = self._segments(s.dtype)
         pos = s.clamp(0.0, self.s_max) / self.grid_step
-        i0 = pos.detach().floor().long().clamp_(0, grid.shape[0] - 2)
+        i0 = pos.detach().floor().long().clamp_(0, seg.shape[0] - 1)
         frac = (pos - i0.to(pos.dtype)).unsqueeze(-1)
-        g0 = grid[i0]
-        return g0 + frac * (grid[i0 + 1] - g0)
+        g0, dg = seg[i0].chunk(2, dim=-1)
+        return torch.addcmul(g0, frac, dg)
+
+    def _segments(self, dtype: torch.dtype) -> torch.Tensor:
+        """``[G-1, 2W]`` table of segment starts and increments in ``dtype`` (cached per dtype)."""
+        cache = self.__dict__.setdefault("_segment_cache", {})
+        key = (dtype, self.phi_grid.device, self.phi_grid.data_ptr(), self.phi_grid._version)
+        if key not in cache:
+            grid = self.phi_grid.to(dtype)
+            cache.clear()
+            cache[key] = torch.cat([grid[:-1], grid[1:] - grid[:-1]], dim=-1)
+        return cache[key]
 
     def homogeneous(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``xi1(s) = (1 + alpha s/2) e^{-alpha s/2}``, ``xi2(s) = s e^{-alpha s/2}`` (analytic)."""
@@ -149,7 +160,12 @@ class ProDMP(nn.Module):
         if weights.shape[-1] != self.num_basis:
             raise ValueError(f"weights must end with {self.num_basis} basis weights, got {tuple(weights.shape)}")
         s = (times / tau.unsqueeze(-1)).clamp(0.0, self.s_max)  # [..., Q]
-        forced = (self.weight_basis(s) @ weights.unsqueeze(-1)).squeeze(-1)  # [..., Q]
+        phi = self.weight_basis(s)  # [..., Q, W]
+        if s.dim() >= 2 and s.shape[-2] == 1 and weights.dim() >= 2:
+            # tau shared over the DOF dim: one [Q, W] @ [W, D] product per node instead of D broadcast copies
+            forced = torch.matmul(phi.squeeze(-3), weights.transpose(-1, -2)).transpose(-1, -2)  # [..., D, Q]
+        else:
+            forced = (phi @ weights.unsqueeze(-1)).squeeze(-1)  # [..., Q]
         xi1, xi2 = self.homogeneous(s)
         y0_, g_ = y0.unsqueeze(-1), goal.unsqueeze(-1)
         if self.relative_goal:

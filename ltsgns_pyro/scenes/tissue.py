@@ -12,7 +12,8 @@ Design (documented choices where SPEC §1 leaves room):
   ``0.02 m/s`` (``2e-4 m`` per frame, 2 cm over the trajectory) in a random in-plane direction
   ``θ ~ U[0, 2π)``. Pushing down compresses the flap, which then buckles out of its plane (several cm),
   so the motion is genuinely 3D. At 0.03 m/s, 4 of 150 trajectories (ν = 0.49, downward pushes) inverted
-  an element late in the trajectory; at 0.02 m/s none of the swept seeds did. The recorded gripper position ``[T+1, 1, 3]`` is the mid-point of the gripped node.
+  an element late in the trajectory; at 0.02 m/s none of 150 (50 seeds × 3 ν, min J ≈ 0.19) did.
+  The recorded gripper position ``[T+1, 1, 3]`` is the mid-point of the gripped node.
 * Material: ν from {−0.9, 0, 0.49} with E = 10 k, 80 k, 30 kPa; for continuous ν, E is interpolated
   piecewise-linearly between those three points. Rayleigh α = β = 0.1; frame ``dt = 0.01 s``.
 * Frame 0 is the quasi-static gravity-loaded state with the gripper holding its node (``settle``).
