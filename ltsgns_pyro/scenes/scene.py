@@ -73,6 +73,9 @@ class Scene:
         """A copy of the scene minus every effect of the given name (e.g. the collider)."""
         from dataclasses import replace
 
+        if not any(e.name == effect_name for e in self.effects):
+            declared = [e.name for e in self.effects]
+            raise ValueError(f"Scene.without: {self.where()} declares no effect {effect_name!r}; it has {declared}")
         return replace(self, effects=[e for e in self.effects if e.name != effect_name])
 
     def where(self) -> str:
