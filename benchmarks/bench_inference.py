@@ -32,22 +32,28 @@ SVI = ("AutoNormal", "AutoMultivariateNormal", "AutoIAFNormal", "GMMGradient")
 
 def run_linear_gaussian(quick: bool, out: Path, threshold: float) -> dict[str, tuple[float, int] | None]:
     prob = make_linear_gaussian(num_tasks=64, dim=8, num_obs=8, sigma=0.5, seed=0)
-    semtrux_budgets = [2, 4, 6, 8, 10, 12, 15, 20, 25, 30, 40] + ([] if quick else [60, 80])
-    svi_budgets = [25, 50, 100, 200, 400, 800] + ([] if quick else [1600, 3200])
-    lrs = {"AutoNormal": [0.02], "AutoMultivariateNormal": [0.01], "AutoIAFNormal": [0.005],
-           "GMMGradient": [0.02]} if quick else \
-        {g: [0.005, 0.01, 0.02, 0.05] for g in SVI}
+    n_eval = 1000 if quick else 2000
+    semtrux_budgets = [5, 10, 12, 15, 20, 30] if quick else [2, 4, 6, 8, 10, 12, 15, 20, 25, 30, 40, 60]
+    svi_budgets = [50, 200, 800] if quick else [25, 50, 100, 200, 400, 800, 1600, 3200]
+    iaf_budgets = [50] if quick else [25, 50, 100, 200, 400, 800]
+    if quick:
+        lrs = {"AutoNormal": [0.02], "AutoMultivariateNormal": [0.02], "AutoIAFNormal": [0.001],
+               "GMMGradient": [0.01]}
+    else:
+        lrs = {g: [0.005, 0.01, 0.02, 0.05] for g in SVI}
+        lrs["AutoIAFNormal"] = [0.0005, 0.001, 0.005]
     rows = compare(prob.model, prob.args, methods=["SEMTRUX", "SEMTRUX_FIXED"], budgets=semtrux_budgets,
-                   reference=prob, num_eval_samples=2000, elbo_particles=0,
+                   reference=prob, num_eval_samples=n_eval, elbo_particles=0,
                    method_options={"SEMTRUX_FIXED": {"initial_stepsize": 0.1}})
     for guide in SVI:
         labels = [f"{guide}@lr={lr:g}" for lr in lrs[guide]]
         opts = {lab: {"lr": lr, "num_particles": 4} for lab, lr in zip(labels, lrs[guide], strict=True)}
-        rows += compare(prob.model, prob.args, methods=labels, budgets=svi_budgets, reference=prob,
-                        num_eval_samples=2000, elbo_particles=0, method_options=opts)
-    nuts_budgets = [100, 200] if quick else [100, 300, 600]
+        budgets = iaf_budgets if guide == "AutoIAFNormal" else svi_budgets
+        rows += compare(prob.model, prob.args, methods=labels, budgets=budgets, reference=prob,
+                        num_eval_samples=n_eval, elbo_particles=0, method_options=opts)
+    nuts_budgets = [60] if quick else [100, 300, 600]
     rows += compare(prob.model, prob.args, methods=["NUTS"], budgets=nuts_budgets, reference=prob,
-                    num_eval_samples=2000, elbo_particles=0, method_options={"NUTS": {"seed": 0}})
+                    num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}})
     write_csv(rows, out / "linear_gaussian.csv")
     plot_rows(rows, out / "linear_gaussian.png", "moment_err", threshold,
               "(a) linear-Gaussian, d=8, 64 tasks: moment error vs time")
@@ -68,14 +74,18 @@ def mode_metrics(z: torch.Tensor) -> dict[str, float]:
 
 def run_bimodal(quick: bool, out: Path) -> None:
     prob = make_bimodal(num_tasks=16, dim=8, sigma_sq=0.3, y_sq=1.0, seed=0)
-    budgets_it = [10, 30, 60] if quick else [10, 30, 60, 120, 200]
-    budgets_svi = [200, 800] if quick else [200, 800, 2000]
+    n_eval = 1000 if quick else 2000
+    budgets_it = [20, 60] if quick else [10, 30, 60, 120, 200]
     rows = compare(prob.model, prob.args, methods=["SEMTRUX"], budgets=budgets_it, reference=prob,
-                   num_eval_samples=2000, elbo_particles=0, extra_metrics=mode_metrics)
+                   num_eval_samples=n_eval, elbo_particles=0, extra_metrics=mode_metrics)
     opts = {g: {"lr": 0.02, "num_particles": 4} for g in SVI}
-    opts["AutoIAFNormal"]["lr"] = 0.005
-    rows += compare(prob.model, prob.args, methods=list(SVI), budgets=budgets_svi, reference=prob,
-                    num_eval_samples=2000, elbo_particles=0, extra_metrics=mode_metrics, method_options=opts)
+    opts["AutoIAFNormal"]["lr"] = 0.001
+    for guide in SVI:
+        budgets = ([100, 400] if quick else [200, 800, 2000]) if guide != "AutoIAFNormal" else \
+            ([100] if quick else [200, 800])
+        rows += compare(prob.model, prob.args, methods=[guide], budgets=budgets, reference=prob,
+                        num_eval_samples=n_eval, elbo_particles=0, extra_metrics=mode_metrics,
+                        method_options=opts)
     write_csv(rows, out / "bimodal.csv")
     plot_rows(rows, out / "bimodal.png", "swd", None, "(b) bimodal: sliced W2 vs time")
     print("(b) bimodal z_1 (y = z_1^2 + noise), 16 tasks: final row per method")

@@ -161,12 +161,8 @@ def sample(gmm: GMM, num_samples: int, generator: torch.Generator | None = None)
     probs = gmm.log_weights.exp()
     labels = torch.multinomial(probs, num_samples, replacement=True, generator=generator).T  # [n, B]
     eps = torch.randn(num_samples, B, d, dtype=gmm.means.dtype, generator=generator)
-    idx = labels.unsqueeze(-1)
-    mu = torch.gather(gmm.means.expand(num_samples, B, K, d), 2, idx.unsqueeze(-1).expand(-1, -1, 1, d))
-    L = torch.gather(
-        gmm.chol.expand(num_samples, B, K, d, d), 2, idx[..., None, None].expand(-1, -1, 1, d, d)
-    )
-    z = mu.squeeze(2) + (L.squeeze(2) @ eps.unsqueeze(-1)).squeeze(-1)
+    rows = torch.arange(B).expand(num_samples, B)
+    z = gmm.means[rows, labels] + (gmm.chol[rows, labels] @ eps.unsqueeze(-1)).squeeze(-1)
     return z, labels
 
 

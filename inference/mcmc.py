@@ -14,7 +14,6 @@ from typing import Any
 
 import pyro
 import pyro.poutine as poutine
-import torch
 from pyro.infer import MCMC, NUTS
 from torch import Tensor
 

@@ -13,6 +13,8 @@ Order within an iteration (a loop over *iterations* only, never over tasks):
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -51,6 +53,18 @@ class IterationInfo:
     ess: Tensor
 
 
+@contextmanager
+def _threads(n: int | None) -> Iterator[None]:
+    previous = torch.get_num_threads()
+    if n is not None and n != previous:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+
+
 def semtrux_step(
     gmm: GMM,
     state: SemtruxState,
@@ -62,15 +76,17 @@ def semtrux_step(
 ) -> tuple[GMM, SemtruxState, IterationInfo]:
     """One SEMTRUX iteration for the tasks ``task_ids`` (rows of ``gmm`` and ``state``)."""
     buffer = buffer if buffer is not None else SampleBuffer(0)
-    z = draw_fresh(gmm, config.samples_per_component, seed, task_ids, state.step)
+    with _threads(config.algebra_threads):
+        z = draw_fresh(gmm, config.samples_per_component, seed, task_ids, state.step)
     log_p, grad_p = target.log_density_and_grad(z)
-    samples = buffer.add(gmm, z, log_p.to(torch.float64), grad_p.to(torch.float64))
-    est = stein_estimate(gmm, samples)
-    stepsize = adapt_stepsize(state.stepsize, est.reward, state.last_reward, config)
-    tr = trust_region_update(gmm, est.R, est.r, stepsize, config.bisection_steps, config.max_log_eta)
-    log_w = gmm.log_weights
-    if config.update_weights and gmm.num_components > 1:
-        log_w = update_weights(log_w, est.reward, config.weight_stepsize, config.min_weight)
+    with _threads(config.algebra_threads):
+        samples = buffer.add(gmm, z, log_p.to(torch.float64), grad_p.to(torch.float64))
+        est = stein_estimate(gmm, samples)
+        stepsize = adapt_stepsize(state.stepsize, est.reward, state.last_reward, config)
+        tr = trust_region_update(gmm, est.R, est.r, stepsize, config.bisection_steps, config.max_log_eta)
+        log_w = gmm.log_weights
+        if config.update_weights and gmm.num_components > 1:
+            log_w = update_weights(log_w, est.reward, config.weight_stepsize, config.min_weight)
     new_gmm = GMM(log_w, tr.means, tr.chol)
     new_state = SemtruxState(
         stepsize=stepsize,

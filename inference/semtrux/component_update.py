@@ -10,12 +10,13 @@ parameters
     \Lambda'(\eta) = \Lambda + R/\eta, \qquad h'(\eta) = \Lambda\mu + r/\eta, \qquad
     \mu' = \Lambda'^{-1} h', \qquad \eta \ge 1.
 
-:math:`\eta = 1` is the full natural-gradient (Newton) step — for a Gaussian target it lands exactly on
-the target — and a larger :math:`\eta` is a smaller step (:math:`\eta\to\infty` keeps the component).
+:math:`\eta = 1` is the full natural-gradient (Newton) step — for a Gaussian target and exact estimates
+it lands on the target — and a larger :math:`\eta` is a smaller step (:math:`\eta\to\infty` keeps the component).
 The smallest feasible :math:`\eta` is found by a vectorised bisection on :math:`\log\eta\in[0,\log\eta_{max}]`;
 a candidate is feasible when :math:`\Lambda'` is positive definite (``torch.linalg.cholesky_ex`` info 0),
 the resulting covariance :math:`L'L'^\top` factorises too (a numerical guard against near-singular
-steps that an unbounded ε would allow), every number is finite and :math:`\mathrm{KL}(\mathcal N'\|\mathcal N)\le\varepsilon`. If :math:`\eta=1` is
+steps that an unbounded ε would allow), every number is finite and
+:math:`\mathrm{KL}(\mathcal N'\|\mathcal N)\le\varepsilon`. If :math:`\eta=1` is
 feasible it is taken; if not even :math:`\eta_{max}` is, the component is kept bit-identical.
 """
 

@@ -28,6 +28,9 @@ class SemtruxConfig:
         update_weights: whether to run the weight update at all (K = 1 ignores it).
         bisection_steps: iterations of the bisection on log η.
         max_log_eta: upper end of the bracket, log η_max (η ≥ 1 always: η = 1 is the full natural step).
+        algebra_threads: torch intra-op threads for the GMM algebra of an iteration (not for the target
+            evaluation); the many tiny batched 8×8 operations run fastest, and immune to CPU
+            oversubscription, on one thread. ``None`` leaves torch's setting alone.
     """
 
     num_components: int = 3
@@ -45,6 +48,7 @@ class SemtruxConfig:
     update_weights: bool = True
     bisection_steps: int = 30
     max_log_eta: float = 35.0
+    algebra_threads: int | None = 1
 
     def __post_init__(self) -> None:
         checks = {
