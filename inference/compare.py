@@ -214,12 +214,15 @@ def plot_rows(rows: Sequence[dict[str, Any]], path: str | Path, accuracy_key: st
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    for label in dict.fromkeys(r["method"] for r in rows):
+    fig, ax = plt.subplots(figsize=(7.2, 4.8))
+    labels = list(dict.fromkeys(r["method"] for r in rows))
+    colors = plt.get_cmap("tab20")
+    for i, label in enumerate(labels):
         pts = [(r["wall_s"], r[accuracy_key]) for r in rows if r["method"] == label
                and math.isfinite(r[accuracy_key]) and r["wall_s"] > 0]
         if pts:
-            ax.plot(*zip(*pts, strict=True), marker="o", ms=3, label=label)
+            ax.plot(*zip(*pts, strict=True), marker="os^D"[i % 4], ms=3, color=colors(i % 20),
+                    ls=("-", "--", ":")[(i // 20) % 3], label=label)
     if threshold is not None:
         ax.axhline(threshold, color="k", ls="--", lw=0.8, label=f"threshold {threshold:g}")
     ax.set_xscale("log")
