@@ -34,12 +34,17 @@ def run_linear_gaussian(quick: bool, out: Path, threshold: float) -> dict[str, t
     prob = make_linear_gaussian(num_tasks=64, dim=8, num_obs=8, sigma=0.5, seed=0)
     n_eval = 1000 if quick else 2000
     semtrux_budgets = [5, 10, 12, 15, 20, 30] if quick else [2, 4, 6, 8, 10, 12, 15, 20, 25, 30, 40, 60]
-    svi_budgets = [50, 200, 800] if quick else [25, 50, 100, 200, 400, 800, 1600, 3200]
-    iaf_budgets = [50] if quick else [25, 50, 100, 200, 400, 800]
     if quick:
+        # --quick keeps every guide in the run but spends its budget on the guide that reaches the
+        # threshold in the full run (GMMGradient at lr 0.005), so the quick line has a finite ratio too.
+        svi_budgets = {"AutoNormal": [200], "AutoMultivariateNormal": [200], "AutoIAFNormal": [50],
+                       "GMMGradient": [400, 800, 1200, 1600, 2000, 2400]}
         lrs = {"AutoNormal": [0.02], "AutoMultivariateNormal": [0.02], "AutoIAFNormal": [0.001],
-               "GMMGradient": [0.01]}
+               "GMMGradient": [0.005]}
     else:
+        full = [25, 50, 100, 200, 400, 800, 1600, 3200]
+        svi_budgets = {g: full for g in SVI}
+        svi_budgets["AutoIAFNormal"] = [25, 50, 100, 200, 400, 800]
         lrs = {g: [0.005, 0.01, 0.02, 0.05] for g in SVI}
         lrs["AutoIAFNormal"] = [0.0005, 0.001, 0.005]
     rows = compare(prob.model, prob.args, methods=["SEMTRUX", "SEMTRUX_FIXED"], budgets=semtrux_budgets,
@@ -48,10 +53,9 @@ def run_linear_gaussian(quick: bool, out: Path, threshold: float) -> dict[str, t
     for guide in SVI:
         labels = [f"{guide}@lr={lr:g}" for lr in lrs[guide]]
         opts = {lab: {"lr": lr, "num_particles": 4} for lab, lr in zip(labels, lrs[guide], strict=True)}
-        budgets = iaf_budgets if guide == "AutoIAFNormal" else svi_budgets
-        rows += compare(prob.model, prob.args, methods=labels, budgets=budgets, reference=prob,
+        rows += compare(prob.model, prob.args, methods=labels, budgets=svi_budgets[guide], reference=prob,
                         num_eval_samples=n_eval, elbo_particles=0, method_options=opts)
-    nuts_budgets = [60] if quick else [100, 300, 600]
+    nuts_budgets = [40] if quick else [100, 300, 600]
     rows += compare(prob.model, prob.args, methods=["NUTS"], budgets=nuts_budgets, reference=prob,
                     num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}})
     write_csv(rows, out / "linear_gaussian.csv")
@@ -75,13 +79,13 @@ def mode_metrics(z: torch.Tensor) -> dict[str, float]:
 def run_bimodal(quick: bool, out: Path) -> None:
     prob = make_bimodal(num_tasks=16, dim=8, sigma_sq=0.3, y_sq=1.0, seed=0)
     n_eval = 1000 if quick else 2000
-    budgets_it = [20, 60] if quick else [10, 30, 60, 120, 200]
+    budgets_it = [20, 40] if quick else [10, 30, 60, 120, 200]
     rows = compare(prob.model, prob.args, methods=["SEMTRUX"], budgets=budgets_it, reference=prob,
                    num_eval_samples=n_eval, elbo_particles=0, extra_metrics=mode_metrics)
     opts = {g: {"lr": 0.02, "num_particles": 4} for g in SVI}
     opts["AutoIAFNormal"]["lr"] = 0.001
     for guide in SVI:
-        budgets = ([100, 400] if quick else [200, 800, 2000]) if guide != "AutoIAFNormal" else \
+        budgets = ([100, 300] if quick else [200, 800, 2000]) if guide != "AutoIAFNormal" else \
             ([100] if quick else [200, 800])
         rows += compare(prob.model, prob.args, methods=[guide], budgets=budgets, reference=prob,
                         num_eval_samples=n_eval, elbo_particles=0, extra_metrics=mode_metrics,
