@@ -1,0 +1,1 @@
+"""HDF5 datasets, meta-learning tasks, point clouds and meshio export (SPEC §2)."""

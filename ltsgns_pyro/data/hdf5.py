@@ -1,0 +1,221 @@
+"""HDF5 storage of trajectories (SPEC §2): one file per task and split, atomic writes, strict reads.
+
+File layout (``schema_version`` 1)::
+
+    /                         attrs: format="ltsgns-pyro", schema_version, generator_version, task, split,
+                                     base_seed, nu_mode, num_trajectories, norm_center [D], norm_scale,
+                                     rejected_seeds (draws the simulator rejected, never stored)
+    /traj_00000/mesh_pos      [T+1, N, D] float64, world units
+    /traj_00000/faces         [F, 3] int64
+    /traj_00000/edges         [E, 2] int64
+    /traj_00000/collider_pos  [T+1, M, D] (plate)  or  gripper_pos (tissue)
+    /traj_00000/collider_faces[Fc, 3] int64 (plate only)
+    /traj_00000/poisson_ratio, youngs_modulus, seed    scalars
+    /traj_00000               attrs: the scalar scene parameters
+
+Positions are stored in world units; the per-task normalisation to [-1, 1] (an isotropic scale around a
+per-axis centre, computed on the training split and shared by all splits) is stored in the root
+attributes and applied by the reader (:class:`TrajectoryFile`).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ltsgns_pyro.scenes.trajectory import TASKS, Trajectory
+
+FORMAT = "ltsgns-pyro"
+SCHEMA_VERSION = 1
+GENERATOR_VERSION = "1"
+_KINEMATIC_NAME = {"plate": "collider_pos", "tissue": "gripper_pos"}
+_REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
+
+
+class DatasetError(ValueError):
+    """A data file is missing, truncated, foreign, of another schema version, or inconsistent."""
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Isotropic map of world positions into [-1, 1]: ``x_n = (x - center) / scale`` (SPEC §2)."""
+
+    center: np.ndarray
+    scale: float
+
+    @classmethod
+    def fit(cls, trajectories: Iterable[Trajectory], margin: float = 1.0) -> Normalization:
+        """Bounding box of all mesh and kinematic positions; the largest half-extent becomes the scale."""
+        lo, hi = None, None
+        for tr in trajectories:
+            pts = np.concatenate([tr.mesh_pos.reshape(-1, tr.dim), tr.collider_pos.reshape(-1, tr.dim)])
+            lo = pts.min(0) if lo is None else np.minimum(lo, pts.min(0))
+            hi = pts.max(0) if hi is None else np.maximum(hi, pts.max(0))
+        if lo is None:
+            raise ValueError("Normalization.fit: no trajectories given")
+        center = 0.5 * (lo + hi)
+        scale = float(0.5 * (hi - lo).max()) * margin
+        return cls(center=center, scale=max(scale, 1e-12))
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """World -> normalised coordinates."""
+        return (x - self.center) / self.scale
+
+    def invert(self, x: np.ndarray) -> np.ndarray:
+        """Normalised -> world coordinates."""
+        return x * self.scale + self.center
+
+    def normalize(self, traj: Trajectory) -> Trajectory:
+        """A copy of ``traj`` with normalised mesh and kinematic positions."""
+        return replace(traj, mesh_pos=self.apply(traj.mesh_pos), collider_pos=self.apply(traj.collider_pos))
+
+
+def write_trajectories(
+    path: str | os.PathLike,
+    trajectories: Sequence[Trajectory],
+    *,
+    task: str,
+    split: str,
+    normalization: Normalization,
+    base_seed: int,
+    nu_mode: str,
+    rejected_seeds: Sequence[int] = (),
+) -> Path:
+    """Write ``trajectories`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    if task not in TASKS:
+        raise ValueError(f"write_trajectories: task must be one of {TASKS}, got {task!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w", track_order=True) as f:
+            f.attrs.update(
+                format=FORMAT,
+                schema_version=SCHEMA_VERSION,
+                generator_version=GENERATOR_VERSION,
+                task=task,
+                split=split,
+                base_seed=int(base_seed),
+                nu_mode=str(nu_mode),
+                num_trajectories=len(trajectories),
+                norm_center=np.asarray(normalization.center, dtype=np.float64),
+                norm_scale=float(normalization.scale),
+                rejected_seeds=np.asarray(list(rejected_seeds), dtype=np.int64),
+            )
+            for i, tr in enumerate(trajectories):
+                if tr.task != task:
+                    raise ValueError(
+                        f"write_trajectories: trajectory {i} is a {tr.task!r} trajectory, file is {task!r}"
+                    )
+                tr.validate()
+                g = f.create_group(f"traj_{i:05d}")
+                g.create_dataset("mesh_pos", data=tr.mesh_pos.astype(np.float64))
+                g.create_dataset("faces", data=tr.faces.astype(np.int64))
+                g.create_dataset("edges", data=tr.edges.astype(np.int64))
+                g.create_dataset(_KINEMATIC_NAME[task], data=tr.collider_pos.astype(np.float64))
+                if task == "plate":
+                    g.create_dataset("collider_faces", data=tr.collider_faces.astype(np.int64))
+                g.create_dataset("poisson_ratio", data=float(tr.poisson_ratio))
+                g.create_dataset("youngs_modulus", data=float(tr.youngs_modulus))
+                g.create_dataset("seed", data=int(tr.seed))
+                for k, v in tr.params.items():
+                    g.attrs[k] = v
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
+
+
+class TrajectoryFile:
+    """Reader of one task/split file; returns typed :class:`Trajectory` objects (normalised by default).
+
+    Opening checks the format marker, the schema version and the trajectory count; a truncated, foreign or
+    wrong-version file raises :class:`DatasetError` naming the file and the problem.
+    """
+
+    def __init__(self, path: str | os.PathLike, normalized: bool = True) -> None:
+        self.path = Path(path)
+        self.normalized = normalized
+        if not self.path.is_file():
+            raise DatasetError(f"{self.path}: no such data file")
+        try:
+            with h5py.File(self.path, "r") as f:
+                attrs = dict(f.attrs)
+                names = sorted(k for k in f.keys() if k.startswith("traj_"))
+        except OSError as e:
+            raise DatasetError(f"{self.path}: not a readable HDF5 file (truncated or foreign?): {e}") from e
+        if attrs.get("format") != FORMAT:
+            raise DatasetError(f"{self.path}: not an ltsgns-pyro data file (root attribute 'format' missing or wrong)")
+        version = attrs.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise DatasetError(
+                f"{self.path}: schema_version {version} is not supported (this code reads {SCHEMA_VERSION});"
+                " regenerate the data with `ltsgns generate`"
+            )
+        self.task = str(attrs["task"])
+        if self.task not in TASKS:
+            raise DatasetError(f"{self.path}: unknown task {self.task!r}")
+        self.split = str(attrs.get("split", ""))
+        self.attrs = attrs
+        if len(names) != int(attrs.get("num_trajectories", -1)):
+            raise DatasetError(
+                f"{self.path}: holds {len(names)} trajectories but the header announces "
+                f"{attrs.get('num_trajectories')} (incomplete file)"
+            )
+        self._names = names
+        self.normalization = Normalization(
+            center=np.asarray(attrs["norm_center"], dtype=np.float64), scale=float(attrs["norm_scale"])
+        )
+        self._cache: dict[int, Trajectory] = {}
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def __getitem__(self, index: int) -> Trajectory:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"{self.path}: trajectory index {index} out of range [0, {len(self)})")
+        index %= len(self)
+        if index not in self._cache:
+            self._cache[index] = self._read(index)
+        return self._cache[index]
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    def _read(self, index: int) -> Trajectory:
+        name = self._names[index]
+        kin = _KINEMATIC_NAME[self.task]
+        with h5py.File(self.path, "r") as f:
+            g = f[name]
+            missing = [k for k in (*_REQUIRED, kin) if k not in g]
+            if missing:
+                raise DatasetError(f"{self.path}: group {name} lacks datasets {missing}")
+            try:
+                tr = Trajectory(
+                    task=self.task,
+                    mesh_pos=g["mesh_pos"][()],
+                    faces=g["faces"][()],
+                    edges=g["edges"][()],
+                    collider_pos=g[kin][()],
+                    collider_faces=g["collider_faces"][()] if "collider_faces" in g else np.zeros((0, 3), np.int64),
+                    poisson_ratio=float(g["poisson_ratio"][()]),
+                    youngs_modulus=float(g["youngs_modulus"][()]),
+                    seed=int(g["seed"][()]),
+                    params={k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()},
+                )
+            except OSError as e:
+                raise DatasetError(f"{self.path}: group {name} cannot be read (truncated file?): {e}") from e
+        try:
+            tr.validate()
+        except ValueError as e:
+            raise DatasetError(f"{self.path}: group {name}: {e}") from e
+        return self.normalization.normalize(tr) if self.normalized else tr
