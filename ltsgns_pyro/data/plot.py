@@ -49,8 +49,14 @@ def plot_frames(
     title: str = "",
 ) -> plt.Figure:
     """One panel per frame: ground truth mesh in blue, prediction (if any) as an orange wireframe,
-    the kinematic object in grey. Works for 2D (``D = 2``) and 3D (``D = 3``) trajectories."""
+    the kinematic object in grey. Works for 2D (``D = 2``) and 3D (``D = 3``) trajectories; in 3D the
+    world's y axis (the up direction of the scenes, against gravity) is drawn vertically."""
     mesh_pos = np.asarray(mesh_pos)
+    if mesh_pos.shape[2] == 3:  # world (x, y, z) -> plot (x, z, y): y up
+        up = [0, 2, 1]
+        mesh_pos = mesh_pos[..., up]
+        collider_pos = None if collider_pos is None else np.asarray(collider_pos)[..., up]
+        pred_pos = None if pred_pos is None else np.asarray(pred_pos)[..., up]
     frames = list(frames) if frames is not None else default_frames(mesh_pos.shape[0])
     dim = mesh_pos.shape[2]
     fig = plt.figure(figsize=(3.6 * len(frames), 3.8))
@@ -89,7 +95,11 @@ def plot_frames(
             ax.set_xlim(lo[0] - pad, hi[0] + pad)
             ax.set_ylim(lo[1] - pad, hi[1] + pad)
             ax.set_zlim(lo[2] - pad, hi[2] + pad)
-            ax.set_box_aspect(hi - lo + 2 * pad)
+            extent = hi - lo + 2 * pad
+            ax.set_box_aspect(np.maximum(extent, 0.3 * extent.max()))  # keep thin flaps readable
+            ax.set_xlabel("x")
+            ax.set_ylabel("z")
+            ax.set_zlabel("y")
         ax.set_title(f"t = {t}")
     if title:
         fig.suptitle(title)
