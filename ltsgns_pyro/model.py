@@ -139,7 +139,9 @@ class LTSGNS(PyroModule):
         h = self.encoder(g.node_features, g.edge_features, g.edge_index)
         return Encoding(h=h[mesh_node_index(g)])
 
-    def trajectory(self, encoding: Encoding, z: torch.Tensor | None, anchor_pos: torch.Tensor, times: torch.Tensor):
+    def trajectory(
+        self, encoding: Encoding, z: torch.Tensor | None, anchor_pos: torch.Tensor, times: torch.Tensor
+    ) -> torch.Tensor:
         """Positions ``[..., B, Q, N, D]`` at trajectory times ``times`` (``[B, Q]`` or ``[Q]``)."""
         params = self.decoder(encoding.h, None if z is None else z.to(encoding.h.dtype))
         return self.head(params, anchor_pos, times.to(encoding.h.dtype))
