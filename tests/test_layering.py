@@ -1,0 +1,56 @@
+"""SPEC §0: layers import only downward, and ``inference/`` never imports ``ltsgns_pyro``."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# layer -> the ltsgns_pyro layers it may import (besides itself)
+ALLOWED = {
+    "scenes": set(),
+    "data": {"scenes"},
+    "graph": {"scenes"},
+    "nn": set(),
+    "likelihood": set(),
+    "model": {"nn", "graph", "data", "scenes", "likelihood"},
+    "cli": {"model", "nn", "graph", "data", "scenes", "likelihood"},
+}
+
+
+def imported_modules(path: Path) -> set[str]:
+    mods = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            mods |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            mods.add(node.module)
+    return mods
+
+
+def layer_of(path: Path) -> str:
+    rel = path.relative_to(ROOT / "ltsgns_pyro")
+    return rel.parts[0].removesuffix(".py")
+
+
+def test_inference_never_imports_ltsgns_pyro():
+    files = list((ROOT / "inference").rglob("*.py"))
+    assert files
+    for f in files:
+        bad = [m for m in imported_modules(f) if m.split(".")[0] == "ltsgns_pyro"]
+        assert not bad, f"{f.relative_to(ROOT)} imports {bad}"
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "ltsgns_pyro").rglob("*.py")), ids=lambda p: str(p.relative_to(ROOT)))
+def test_layers_import_only_downward(path):
+    if path.name == "__init__.py" and path.parent.name == "ltsgns_pyro":
+        return
+    layer = layer_of(path)
+    assert layer in ALLOWED, f"unknown layer {layer!r}: add it to ALLOWED with its place in SPEC §0"
+    for m in imported_modules(path):
+        parts = m.split(".")
+        if parts[0] != "ltsgns_pyro" or len(parts) == 1:
+            continue
+        assert parts[1] == layer or parts[1] in ALLOWED[layer], f"{path.relative_to(ROOT)} ({layer}) imports {m}"
