@@ -104,12 +104,13 @@ class LTSGNS(PyroModule):
     def prior(self) -> dist.Distribution:
         """``p(z)`` with event shape ``[d]``: N(0, I) or the fixed random GMM (means ~ N(0, I), cov I)."""
         d = self.config.z_dim
-        dtype = next(self.parameters()).dtype
+        p = next(self.parameters())
+        f = dict(dtype=p.dtype, device=p.device)
         if self.config.prior == "normal":
-            return dist.Normal(torch.zeros(d, dtype=dtype), torch.ones(d, dtype=dtype)).to_event(1)
+            return dist.Normal(torch.zeros(d, **f), torch.ones(d, **f)).to_event(1)
         k = self.prior_means.shape[0]
-        comp = dist.MultivariateNormal(self.prior_means.to(dtype), scale_tril=torch.eye(d, dtype=dtype).expand(k, d, d))
-        return dist.MixtureSameFamily(dist.Categorical(logits=torch.zeros(k, dtype=dtype)), comp)
+        comp = dist.MultivariateNormal(self.prior_means.to(**f), scale_tril=torch.eye(d, **f).expand(k, d, d))
+        return dist.MixtureSameFamily(dist.Categorical(logits=torch.zeros(k, **f)), comp)
 
     # ---- deterministic parts ----------------------------------------------------------------------------
     def check_batch(self, batch: TaskBatch) -> None:
@@ -157,14 +158,15 @@ class LTSGNS(PyroModule):
         encoding = encoding if encoding is not None else self.encode(batch)
         if steps is None:
             steps = batch.target_steps if batch.target_steps is not None else torch.arange(batch.num_steps + 1)
-        times = batch.times_of(torch.as_tensor(steps).expand(batch.num_tasks, -1))
+        steps = torch.as_tensor(steps, device=batch.anchor_pos.device)
+        times = batch.times_of(steps.expand(batch.num_tasks, -1))
         return self.trajectory(encoding, z, batch.anchor_pos, times)
 
     def surface_nodes(self, batch: TaskBatch) -> torch.Tensor:
         """Mesh nodes compared with point clouds: the outline nodes in 2D, all recorded nodes in 3D."""
         if self.spec.dim == 2:
-            return torch.as_tensor(boundary_edges(batch.faces).ravel()).unique()
-        return torch.arange(batch.anchor_pos.shape[1])
+            return torch.as_tensor(boundary_edges(batch.faces).ravel(), device=batch.anchor_pos.device).unique()
+        return torch.arange(batch.anchor_pos.shape[1], device=batch.anchor_pos.device)
 
     def log_likelihood(
         self, batch: TaskBatch, z: torch.Tensor, encoding: Encoding | None = None, sigma: float | None = None
@@ -172,7 +174,7 @@ class LTSGNS(PyroModule):
         """``log p_θ(context | z, G)`` per sample and task, ``[..., B]`` (0 for an empty context)."""
         sigma = self.config.sigma if sigma is None else sigma
         if batch.context_size == 0:
-            return torch.zeros(z.shape[:-1], dtype=z.dtype)
+            return torch.zeros(z.shape[:-1], dtype=z.dtype, device=z.device)
         encoding = encoding if encoding is not None else self.encode(batch)
         pred = self.trajectory(encoding, z, batch.anchor_pos, batch.context_times)  # [..., B, C, N, D]
         if batch.context_pos is not None:
