@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ltsgns_pyro.scenes.mesh import edges_from_cells
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
 NODE_TYPES = ("mesh", "collider")
@@ -122,12 +123,6 @@ class Graph:
         )
 
 
-def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """Unique undirected edges ``[E, 2]`` (``i < j``) of triangles ``[F, 3]``."""
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return np.unique(np.sort(e, axis=1), axis=0)
-
-
 def _edge_features(rel: torch.Tensor, type_id: int, spec: GraphSpec, world: torch.Tensor | None) -> torch.Tensor:
     onehot = torch.zeros(rel.shape[0], len(spec.edge_types), dtype=rel.dtype)
     onehot[:, type_id] = 1.0
@@ -185,7 +180,7 @@ def build_graph(
         m = c.shape[0]
         types = spec.edge_types
         if spec.collider_edges and collider_faces is not None and len(collider_faces):
-            ce = torch.as_tensor(unique_edges(np.asarray(collider_faces)), dtype=torch.long)
+            ce = torch.as_tensor(edges_from_cells(np.asarray(collider_faces)), dtype=torch.long)
             cs, cd = torch.cat([ce[:, 0], ce[:, 1]]), torch.cat([ce[:, 1], ce[:, 0]])
             rel = c[cd] - c[cs]
             index.append(torch.stack([cs, cd]) + n)
