@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import replace
 
 import pyro
@@ -153,7 +152,7 @@ def test_chamfer_equals_brute_force_and_handles_padding():
     x = a.clone().requires_grad_(True)
     chamfer_distance(x, b, mask).sum().backward()
     assert torch.isfinite(x.grad).all()
-    assert list(itertools.chain(x.grad[2].flatten().tolist())) == [0.0] * 10  # empty cloud: no gradient
+    assert (x.grad[2] == 0).all()  # empty cloud: no gradient
 
 
 def test_bad_input_is_named():

@@ -1,17 +1,14 @@
-"""Shared fixtures for the inference tests: one torch thread (the CI box has 2 cores) and fixed seeds."""
+"""Shared fixtures for the inference tests: fixed seeds and a clean parameter store (the top-level
+``tests/conftest.py`` already runs every test single-threaded)."""
 
 from __future__ import annotations
 
 import pyro
 import pytest
-import torch
 
 
 @pytest.fixture(autouse=True)
-def _single_thread_and_seed():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _seed_and_clear_param_store():
     pyro.set_rng_seed(0)
     pyro.clear_param_store()
     yield
-    torch.set_num_threads(threads)
