@@ -2,7 +2,8 @@
 
 Measured side by side in one run:
 
-1. ProDMP max abs error against a float64 RK4 integration of the same ODE (τ spread over [0.3, 3.3]).
+1. ProDMP max abs error against a float64 RK4 integration of the same ODE (τ spread over [0.3, 3.3]), for
+   the default phase basis and the time-basis option (``prodmp_max_err`` is the larger of the two).
 2. MPN forward+backward ms per graph with the split first edge layer vs the concatenation form (same
    weights), on a batch of plate graphs and a batch of tissue graphs built from simulated trajectories.
 3. S = 32 target-density evaluations (log p̃ and ∇_z log p̃, one z per task each) on one plate task batch,
@@ -34,16 +35,21 @@ from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
 
 
 def prodmp_error(num_systems: int, num_steps: int) -> float:
-    torch.manual_seed(0)
-    p = ProDMP()
     f64 = torch.float64
-    w = 3 * torch.randn(num_systems, p.num_basis, dtype=f64)
-    g, y0, dy0 = (torch.randn(num_systems, dtype=f64) for _ in range(3))
-    tau = torch.linspace(0.3, 3.3, num_systems, dtype=f64)
-    times, ref = rk4_prodmp(p, w, g, tau, y0, dy0, num_steps=num_steps)
-    err = (p.positions(w, g, tau, y0, times, dy0) - ref).abs().max().item()
-    print(f"ProDMP vs RK4: {num_systems} systems, {num_steps} RK4 steps, max abs error {err:.2e}")
-    return err
+    errors = []
+    for basis in ("phase", "time"):
+        torch.manual_seed(0)
+        p = ProDMP(basis=basis)
+        w = 3 * torch.randn(num_systems, p.num_basis, dtype=f64)
+        g, y0, dy0 = (torch.randn(num_systems, dtype=f64) for _ in range(3))
+        tau = torch.linspace(0.3, 3.3, num_systems, dtype=f64)
+        times, ref = rk4_prodmp(p, w, g, tau, y0, dy0, num_steps=num_steps)
+        errors.append((p.positions(w, g, tau, y0, times, dy0) - ref).abs().max().item())
+        print(
+            f"ProDMP ({basis} basis) vs RK4: {num_systems} systems, {num_steps} RK4 steps, "
+            f"max abs error {errors[-1]:.2e} (trajectory range {ref.abs().max().item():.1f})"
+        )
+    return max(errors)
 
 
 def normalized(trajs):

@@ -53,9 +53,12 @@ class ModelConfig:
     prior_components: int = 3
     prior_seed: int = 0
     split_first_layer: bool = True
-    auto_scale: bool = False
+    auto_scale: bool = True  # the reference LTS-GNS configs set auto_scale_basis: True (SPEC §4)
+    basis: str = "phase"  # ProDMP RBFs in the phase (Li et al. 2023) or "time" (SPEC §4)
 
     def __post_init__(self) -> None:
+        if self.basis not in ("phase", "time"):
+            raise ValueError(f"ModelConfig.basis: expected 'phase' or 'time', got {self.basis!r}")
         if self.prior not in ("normal", "gmm"):
             raise ValueError(f"ModelConfig.prior: expected 'normal' or 'gmm', got {self.prior!r}")
         if self.sigma <= 0:
@@ -95,7 +98,7 @@ class LTSGNS(PyroModule):
             num_hidden_layers=cfg.decoder_layers,
             split_first_layer=cfg.split_first_layer,
         )
-        self.head = TrajectoryHead(ProDMP(num_basis=cfg.num_basis, auto_scale=cfg.auto_scale))
+        self.head = TrajectoryHead(ProDMP(num_basis=cfg.num_basis, auto_scale=cfg.auto_scale, basis=cfg.basis))
         if cfg.prior == "gmm":
             g = torch.Generator().manual_seed(cfg.prior_seed)
             self.register_buffer("prior_means", torch.randn(cfg.prior_components, cfg.z_dim, generator=g))

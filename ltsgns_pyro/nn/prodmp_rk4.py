@@ -6,7 +6,8 @@ time)::
 
     tau^2 y_tt = alpha * (beta * (g_abs - y) - tau * y_t) + f(t / tau),   f(s) = forcing_basis(s) @ w_eff
 
-with ``g_abs = y0 + g`` for a relative goal and ``w_eff = w * weight_scale`` (auto-scaling).
+with ``g_abs = y0 + g`` for a relative goal and ``w_eff = w * weight_scale`` (auto-scaling), for either
+basis (``ProDMP.forcing_basis`` is the definition of the forcing, checked against the formulas in the tests).
 """
 
 from __future__ import annotations
