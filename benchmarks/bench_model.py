@@ -26,11 +26,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
-from ltsgns_pyro.data.tasks import TaskSet  # noqa: E402
 from ltsgns_pyro.graph import AnchorGraphBuilder, batch_graphs  # noqa: E402
 from ltsgns_pyro.model import LTSGNS, ModelConfig  # noqa: E402
 from ltsgns_pyro.nn import MessagePassingNetwork, ProDMP, rk4_prodmp  # noqa: E402
 from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
+from ltsgns_pyro.tasks import TaskSet  # noqa: E402
 
 
 def prodmp_error(num_systems: int, num_steps: int) -> float:

@@ -4,30 +4,39 @@ For a Pyro model whose latent site (default ``"z"``) is a vector per task,
 
 .. code-block:: python
 
-    with pyro.plate("tasks", B):                                   # dim -1
+    with pyro.plate("tasks", size=N, subsample=task_ids):          # dim -1; B = len(task_ids) of N tasks
         z = pyro.sample("z", dist.Normal(0, 1).expand([d]).to_event(1))
         ...likelihood sites (obs=...) and/or pyro.factor...
 
-the guide holds one mixture per task (a table of ``num_tasks`` rows, gathered by task ids),
+the guide holds one mixture per task (a table of ``num_tasks = N`` rows),
 
 .. math::
 
     q_b(z) = \sum_{k=1}^{K} w_{bk}\,\mathcal N(z;\ \mu_{bk},\ L_{bk}L_{bk}^\top),
 
 and samples the site from ``MixtureSameFamily(Categorical, MultivariateNormal)``, whose ``log_prob`` is
-the mixture :math:`\log q`, so it is a proper guide for ``Predictive`` and ``Trace_ELBO``. It has no
-learnable parameters: :meth:`GMMGuide.update` runs SEMTRUX iterations (natural-gradient trust-region
+the mixture :math:`\log q`, so it is a proper guide for ``Predictive``, ``Importance``, ``Trace_ELBO``,
+``TraceGraph_ELBO`` and ``RenyiELBO``. ``TraceMeanField_ELBO`` needs a fully reparameterised guide and
+refuses a mixture (Pyro raises ``NotImplementedError``); use ``Trace_ELBO`` for the ELBO value.
+
+**Following the model's plate.** Calling the guide runs the model up to the site (see
+:func:`~inference.target.read_task_plate`) and opens the same plate with the same subsample, so it samples
+exactly the rows ``task_ids`` of the model's batch and Pyro scales model and guide alike by ``N / B``. A
+model plate that draws its own subsample (``subsample_size=``) is opened with ``subsample_size`` in the guide
+and Pyro replays the guide's draw into the model. A plate whose ``size`` is not the table's ``num_tasks``
+raises a ``ValueError`` saying which sizes disagree. :meth:`update` reads the rows the same way when it is
+given the model's arguments; the fast path ``update(target=fn, task_ids=ids)`` takes them explicitly.
+It has no learnable parameters: :meth:`GMMGuide.update` runs SEMTRUX iterations (natural-gradient trust-region
 steps), evaluating :math:`\log\tilde p(z) = \log p(x\mid z)+\log p(z)` for ``S = K·N_c`` samples per task
 in **one** vectorised model call per iteration (see :class:`~inference.target.PyroModelTarget`), or
 through any callable ``target(z [S, B, d]) -> log p̃ [S, B]`` (a model's fast path).
 
 Example::
 
-    guide = GMMGuide(model, num_tasks=64)
-    guide.update(A, y, num_iters=100)                 # all 64 tasks, batched
-    z = Predictive(model, guide=guide, num_samples=500)(A, y)["z"]
-    with guide.select(torch.tensor([3, 7])):          # forward() on a subset of rows
-        ...
+    guide = GMMGuide(model, num_tasks=N)
+    guide.update(A, y, ids, num_iters=100)            # the batch's rows, read from the model's plate
+    z = Predictive(model, guide=guide, num_samples=500)(A, y, ids)["z"]
+    guide.update(num_iters=1, target=fast_logp, task_ids=ids)   # fast path, explicit rows
 
 The mixture algebra runs in float64; samples are cast to the model's dtype.
 """
@@ -35,8 +44,7 @@ The mixture algebra runs in float64; samples are cast to the model's dtype.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,7 +57,15 @@ from torch import Tensor
 from .gmm import GMM, GMMTable, log_prob, mixture_moments, sample
 from .rng import task_normal
 from .semtrux import IterationInfo, SemtruxConfig, SemtruxState, run_semtrux
-from .target import CallableTarget, PyroModelTarget, SiteInfo, TargetDensity, inspect_site
+from .target import (
+    CallableTarget,
+    PyroModelTarget,
+    SiteInfo,
+    TargetDensity,
+    TaskPlate,
+    inspect_site,
+    read_task_plate,
+)
 
 __all__ = ["GMMGuide", "UpdateResult"]
 
@@ -108,7 +124,6 @@ class GMMGuide(PyroModule):
             self.register_buffer(name, getattr(self._table, name))
         self.register_buffer("seed", torch.tensor(int(seed), dtype=torch.long))
         self._info: SiteInfo | None = None
-        self._active: Tensor | None = None
         self.reset_from_prior()
 
     # ------------------------------------------------------------------ table access
@@ -122,27 +137,17 @@ class GMMGuide(PyroModule):
 
     def _ids(self, task_ids: Tensor | None) -> Tensor:
         if task_ids is None:
-            return self._active if self._active is not None else torch.arange(self.num_tasks)
-        return self._table.check_ids(task_ids)
+            return torch.arange(self.num_tasks)
+        return self._table.check_ids(task_ids.cpu())
 
     def gmm(self, task_ids: Tensor | None = None) -> GMM:
-        """A copy of the mixtures of ``task_ids`` (default: the selected or all tasks)."""
+        """A copy of the mixtures of ``task_ids`` (default: all tasks)."""
         return self._table.gather(self._ids(task_ids))
 
     def _sync_table(self) -> None:
         # load_state_dict copies in place, but keep the table bound to the buffers whatever happens
         for name in GMMTable.FIELDS:
             setattr(self._table, name, getattr(self, name))
-
-    @contextmanager
-    def select(self, task_ids: Tensor) -> Iterator[GMMGuide]:
-        """Within the block, calling the guide samples the rows ``task_ids`` (in that order)."""
-        previous = self._active
-        self._active = self._table.check_ids(task_ids)
-        try:
-            yield self
-        finally:
-            self._active = previous
 
     def reset_from_prior(self, task_ids: Tensor | None = None) -> None:
         """Fresh mixtures: means ~ N(0, I) (seeded per task), covariances I, uniform weights, ε reset."""
@@ -178,12 +183,26 @@ class GMMGuide(PyroModule):
             dist.MultivariateNormal(g.means.to(dtype), scale_tril=g.chol.to(dtype)),
         )
 
+    def task_plate(self, *args: Any, **kwargs: Any) -> TaskPlate:
+        """The model's task plate for these arguments, checked against the table (see the module docstring)."""
+        plate = read_task_plate(self.model, args, kwargs, self.site)
+        if plate.full_size != self.num_tasks:
+            raise ValueError(
+                f"the model's plate {plate.name!r} has size {plate.full_size} but this GMMGuide's table has "
+                f"{self.num_tasks} rows: build the guide with num_tasks={plate.full_size}, or give the model's plate "
+                f"size={self.num_tasks} and the batch's rows as subsample= (pyro.plate(name, size=N, subsample=ids))"
+            )
+        return plate
+
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
-        """Sample the site for the selected tasks inside the model's task plate."""
+        """Sample the site inside the model's task plate, for the rows the plate subsamples."""
         info = self.site_info(*args, **kwargs)
-        ids = self._ids(None)
-        with pyro.plate(info.plate_name, len(ids), dim=info.plate_dim):
-            return pyro.sample(self.site, self.distribution(ids, info.dtype))
+        plate = self.task_plate(*args, **kwargs)
+        if plate.drawn:  # the model draws its subsample: draw it here, Pyro replays it into the model
+            with pyro.plate(plate.name, plate.full_size, subsample_size=plate.subsample_size, dim=plate.dim) as ids:
+                return pyro.sample(self.site, self.distribution(ids, info.dtype))
+        with pyro.plate(plate.name, plate.full_size, subsample=plate.indices, dim=plate.dim):
+            return pyro.sample(self.site, self.distribution(plate.indices, info.dtype))
 
     # ------------------------------------------------------------------ SEMTRUX
     def update(
@@ -199,19 +218,27 @@ class GMMGuide(PyroModule):
         Args:
             *args, **kwargs: the model's arguments for this batch (ignored when ``target`` is given).
             num_iters: SEMTRUX iterations (reference: 1 per θ step in meta-training, 100–200 at test time).
-            task_ids: ``LongTensor [B]`` rows of the table, in the order of the model's task plate
-                (default: the selected or all tasks).
+            task_ids: ``LongTensor [B]`` rows of the table, in the order of the model's task plate (default:
+                the model's plate subsample when the model is given, all rows with ``target``).
             target: instead of the model, a :class:`TargetDensity` or ``fn(z [S, B, d]) -> log p̃ [S, B]``.
         """
         self._sync_table()
-        ids = self._ids(task_ids)
         if target is None:
             info = self.site_info(*args, **kwargs)
+            if task_ids is None:
+                plate = self.task_plate(*args, **kwargs)
+                if plate.drawn:
+                    raise ValueError(
+                        f"update: the model's plate {plate.name!r} draws a new subsample on every call; give it the "
+                        "batch's rows (subsample=ids) or pass task_ids"
+                    )
+                task_ids = plate.indices
             target = PyroModelTarget(self.model, args, kwargs, self.site, self.sample_dim, info)
         elif not isinstance(target, TargetDensity):
             if not callable(target):
                 raise TypeError(f"target must be a TargetDensity or a callable, got {type(target).__name__}")
             target = CallableTarget(target)
+        ids = self._ids(task_ids)
         evals0 = target.num_evals
         gmm = self._table.gather(ids)
         state = SemtruxState(self.stepsize[ids].clone(), self.last_reward[ids].clone(), self.step[ids].clone())

@@ -1,4 +1,11 @@
-r"""Counter-based random numbers keyed by (seed, task id, step, stream).
+r"""The project's one seeding scheme: SplitMix64 key derivation, and counter-based normals from it.
+
+**Derivation.** :func:`derive_seed` ``(k0, k1, ..., kn)`` is ``mix(...mix(mix(k0) ^ k1)... ^ kn)`` with ``mix``
+the SplitMix64 finaliser (64-bit wrap-around; negative keys are taken modulo 2^64); the result, masked to 63
+bits, seeds ``numpy.random.default_rng`` or ``torch.Generator``. Every seeded draw in the project derives its
+seed this way from the user's base seed and named integer keys (split, trajectory, epoch, a stream
+constant), so no two uses share a stream by accident and no magic multipliers are needed.
+:func:`task_normal` uses the same derivation, vectorised over task ids.
 
 SEMTRUX draws its samples from a per-task stream so that the result for a task does not depend on which
 other tasks share its batch: a batched update over ``B`` tasks equals ``B`` single-task updates with the
@@ -15,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["task_normal"]
+__all__ = ["derive_seed", "task_normal"]
 
 _MASK64 = (1 << 64) - 1
 
@@ -43,6 +50,24 @@ def _mix(x: Tensor) -> Tensor:
     return z ^ _lsr(z, 31)
 
 
+def _mix_int(x: int) -> int:
+    """:func:`_mix` on one Python integer (unsigned 64-bit arithmetic)."""
+    z = (x + 0x9E3779B97F4A7C15) & _MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return z ^ (z >> 31)
+
+
+def derive_seed(*keys: int) -> int:
+    """A 63-bit seed derived from integer keys: ``mix(...mix(mix(k0) ^ k1)... ^ kn)`` (see the module docstring)."""
+    if not keys:
+        raise ValueError("derive_seed: needs at least one key")
+    k = _mix_int(int(keys[0]) & _MASK64)
+    for key in keys[1:]:
+        k = _mix_int(k ^ (int(key) & _MASK64))
+    return k & ((1 << 63) - 1)
+
+
 def _uniform(bits: Tensor) -> Tensor:
     """Map int64 bits to float64 uniforms in the open interval (0, 1)."""
     return (_lsr(bits, 11).to(torch.float64) + 0.5) * (1.0 / (1 << 53))
@@ -59,7 +84,7 @@ def task_normal(seed: int, task_ids: Tensor, steps: Tensor, stream: int, shape: 
         shape: per-task shape of the output.
     """
     n = math.prod(shape)
-    with torch.no_grad():
+    with torch.no_grad():  # the key is derive_seed(seed, task_id, step * 0x1000 + stream), vectorised
         key = _mix(torch.full_like(task_ids, _signed(seed), dtype=torch.long))
         key = _mix(key ^ task_ids.long())
         key = _mix(key ^ (steps.long() * 0x1000 + int(stream)))

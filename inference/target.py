@@ -12,7 +12,8 @@ Two sources are supported:
   log-probabilities are reduced to ``[S, B]``.
 
 Reduction of site log-probabilities (:func:`reduce_to_samples_tasks`): a site's ``log_prob`` (already
-scaled and masked by Pyro) is broadcast to have the sample dim and the task dim, every other dim (nested
+scaled and masked by Pyro; the task plate's own subsample factor ``N / B`` is divided out again, since
+:math:`\log\tilde p` is per task) is broadcast to have the sample dim and the task dim, every other dim (nested
 plates, or ``to_event`` leftovers) is summed, and the result is broadcast to ``[S, B]``. Consequently a
 site inside the task plate that does not depend on ``z`` (shape ``[B]``) counts once per sample and task;
 a global site outside the task plate (shape ``[]`` or ``[S, 1]``) is added to **every** task. Such
@@ -34,6 +35,10 @@ from typing import Any, Protocol, runtime_checkable
 import pyro
 import pyro.poutine as poutine
 import torch
+from pyro.poutine.messenger import Messenger
+from pyro.poutine.runtime import _PYRO_STACK
+from pyro.poutine.subsample_messenger import SubsampleMessenger
+from pyro.poutine.util import site_is_subsample
 from torch import Tensor
 
 __all__ = [
@@ -41,7 +46,9 @@ __all__ = [
     "PyroModelTarget",
     "SiteInfo",
     "TargetDensity",
+    "TaskPlate",
     "inspect_site",
+    "read_task_plate",
     "reduce_to_samples_tasks",
 ]
 
@@ -57,7 +64,11 @@ class TargetDensity(Protocol):
 
 @dataclass(frozen=True)
 class SiteInfo:
-    """What a prototype trace says about the latent site: task plate, sizes and dtype."""
+    """What a prototype trace says about the latent site: task plate, sizes and dtype.
+
+    ``num_tasks`` is the number of tasks in the traced batch (the plate's subsample size); ``full_size`` the
+    plate's full size (all tasks, the rows a guide's table needs), equal to ``num_tasks`` without subsampling.
+    """
 
     site: str
     plate_name: str
@@ -66,6 +77,7 @@ class SiteInfo:
     dim: int
     dtype: torch.dtype
     max_plate_nesting: int
+    full_size: int | None = None
 
 
 def inspect_site(model: Callable[..., Any], args: tuple, kwargs: dict, site: str) -> SiteInfo:
@@ -102,7 +114,81 @@ def inspect_site(model: Callable[..., Any], args: tuple, kwargs: dict, site: str
         [-f.dim for s in tr.nodes.values() if s["type"] == "sample" for f in s["cond_indep_stack"] if f.vectorized]
         + [1]
     )
-    return SiteInfo(site, plate.name, plate.dim, plate.size, event[0], node["value"].dtype, nesting)
+    full = plate.full_size if plate.full_size is not None else plate.size
+    return SiteInfo(site, plate.name, plate.dim, plate.size, event[0], node["value"].dtype, nesting, full)
+
+
+@dataclass(frozen=True)
+class TaskPlate:
+    """The task plate around a model's latent site, as the model opens it for the given arguments.
+
+    Attributes:
+        name, dim: the plate's name and dim.
+        full_size: the plate's ``size`` (all tasks).
+        indices: ``LongTensor [B]``, the subsample (``arange(full_size)`` without subsampling).
+        drawn: True if the plate draws its subsample itself (``subsample_size=`` without ``subsample=``): a
+            guide must then open the plate with ``subsample_size`` so Pyro replays its draw into the model.
+    """
+
+    name: str
+    dim: int
+    full_size: int
+    indices: Tensor
+    drawn: bool
+
+    @property
+    def subsample_size(self) -> int:
+        return int(self.indices.shape[0])
+
+
+class _StopAtSite(Exception):
+    pass
+
+
+class _PlateReader(Messenger):
+    """Reads the plate frame and subsample of ``site`` when the model reaches it, then stops the model."""
+
+    def __init__(self, site: str) -> None:
+        super().__init__()
+        self.site = site
+        self.drawn: set[str] = set()
+        self.plate: TaskPlate | None = None
+
+    def _process_message(self, msg: Any) -> None:
+        if site_is_subsample(msg):
+            fn = msg["fn"]
+            if msg["value"] is None and fn.subsample_size is not None and fn.subsample_size < fn.size:
+                self.drawn.add(msg["name"])
+            return
+        if msg["type"] != "sample" or msg["name"] != self.site:
+            return
+        frames = [f for f in msg["cond_indep_stack"] if f.vectorized and f.dim == -1]
+        if not frames:
+            raise ValueError(f"site {self.site!r} must lie inside a task plate at dim -1 (pyro.plate(..., dim=-1))")
+        frame = frames[0]
+        plates = [m for m in _PYRO_STACK if isinstance(m, SubsampleMessenger) and m.name == frame.name]
+        indices = plates[-1].indices if plates else torch.arange(frame.size)
+        full = frame.full_size if frame.full_size is not None else frame.size
+        self.plate = TaskPlate(frame.name, frame.dim, int(full), indices.long(), frame.name in self.drawn)
+        raise _StopAtSite
+
+
+def read_task_plate(model: Callable[..., Any], args: tuple, kwargs: dict, site: str) -> TaskPlate:
+    """Run ``model`` up to its site ``site`` (hidden from outer handlers, nothing sampled) and return its plate.
+
+    This is how a guide follows the model's subsample (``pyro.plate(name, size=N, subsample=ids)``) without
+    being told the ids: the model runs only until the site is reached, so the cost is whatever the model does
+    before sampling the site.
+    """
+    reader = _PlateReader(site)
+    try:
+        with torch.no_grad(), poutine.block(), reader:
+            model(*args, **kwargs)
+    except _StopAtSite:
+        pass
+    if reader.plate is None:
+        raise KeyError(f"the model has no sample site named {site!r}")
+    return reader.plate
 
 
 def reduce_to_samples_tasks(log_prob: Tensor, S: int, B: int, sample_dim: int = -2) -> Tensor:
@@ -185,5 +271,9 @@ class PyroModelTarget(CallableTarget):
         for name, node in tr.nodes.items():
             if node["type"] != "sample" or (name != self.site and not node["is_observed"]):
                 continue
-            total = total + reduce_to_samples_tasks(node["log_prob"], S, B, self.sample_dim)
+            lp = node["log_prob"]
+            for f in node["cond_indep_stack"]:  # undo the task plate's subsample scale N / B: log p̃ is per task
+                if f.name == self.info.plate_name and f.full_size is not None and f.full_size != f.size:
+                    lp = lp * (f.size / f.full_size)
+            total = total + reduce_to_samples_tasks(lp, S, B, self.sample_dim)
         return total

@@ -7,6 +7,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from ltsgns_pyro.families import FAMILIES
+
 
 def _sizes(text: str) -> tuple[int, int, int]:
     parts = text.split(",")
@@ -32,7 +34,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 def cmd_show(args: argparse.Namespace) -> int:
     from ltsgns_pyro.data.hdf5 import TrajectoryFile
-    from ltsgns_pyro.data.plot import plot_frames, save_figure
+    from ltsgns_pyro.viz.plot import plot_frames, save_figure
 
     f = TrajectoryFile(args.file, normalized=not args.world)
     tr = f[args.traj]
@@ -44,8 +46,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from ltsgns_pyro.data.export import export_xdmf
     from ltsgns_pyro.data.hdf5 import TrajectoryFile
+    from ltsgns_pyro.viz.export import export_xdmf
 
     tr = TrajectoryFile(args.file, normalized=not args.world)[args.traj]
     for p in export_xdmf(args.out, tr.mesh_pos, tr.faces, tr.collider_pos, tr.collider_faces):
@@ -57,7 +59,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """The main job on the embedded default: small plate data set and a picture of it."""
     from ltsgns_pyro.data.generate import generate_dataset
     from ltsgns_pyro.data.hdf5 import TrajectoryFile
-    from ltsgns_pyro.data.plot import plot_frames, save_figure
+    from ltsgns_pyro.viz.plot import plot_frames, save_figure
 
     out = Path(args.out)
     paths = generate_dataset("plate", out / "data", sizes=(4, 1, 1), seed=args.seed, workers=2)
@@ -77,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
 
     g = sub.add_parser("generate", help="simulate a data set: DIR/{task}_{train,val,test}.h5")
-    g.add_argument("task", choices=["plate", "tissue"])
+    g.add_argument("task", choices=sorted(FAMILIES), help="task family (ltsgns_pyro.families)")
     g.add_argument("--out", required=True, help="output folder")
     g.add_argument("--sizes", type=_sizes, default=None, help="TRAIN,VAL,TEST (default: the paper's splits)")
     g.add_argument("--seed", type=int, default=0, help="base seed (each trajectory's seed is derived and stored)")

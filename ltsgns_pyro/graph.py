@@ -8,8 +8,8 @@ own one-hot type, built only if the scene has them:
   ``x_dst - x_src`` and its norm;
 * ``collider``: collider–collider along the collider's own triangles (plate disk);
 * ``to_mesh`` / ``from_mesh``: kinematic node -> mesh node and back, for pairs closer than a radius
-  (0.3 plate, 0.2 tissue, normalised coordinates) at the graph's frame, at most ``max_neighbors`` mesh nodes
-  per kinematic node (the nearest).
+  (the family's, ``ltsgns_pyro.families``: 0.3 plate, 0.2 tissue, normalised coordinates) at the graph's
+  frame, at most ``max_neighbors`` mesh nodes per kinematic node (the nearest).
 
 Kinematic edges have no mesh space; their relative-position slot holds the world-space relative position.
 Option ``world_edges``: append the world-space relative position and its norm to every edge.
@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ltsgns_pyro.families import family
 from ltsgns_pyro.scenes.mesh import edges_from_cells
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
@@ -48,13 +49,21 @@ class GraphSpec:
     world_edges: bool = False
 
     @classmethod
-    def for_task(cls, task: str, dim: int, world_edges: bool = False) -> GraphSpec:
-        """The paper's settings: plate (disk with its own edges, radius 0.3), tissue (gripper, radius 0.2)."""
-        if task == "plate":
-            return cls(dim=dim, has_collider=True, collider_edges=True, radius=0.3, world_edges=world_edges)
-        if task == "tissue":
-            return cls(dim=dim, has_collider=True, collider_edges=False, radius=0.2, world_edges=world_edges)
-        raise ValueError(f"GraphSpec.for_task: unknown task {task!r}")
+    def for_task(cls, task: str, dim: int | None = None, world_edges: bool = False) -> GraphSpec:
+        """The family's settings from the registry (``ltsgns_pyro.families``; plate: disk with its own edges,
+        radius 0.3; tissue: gripper, radius 0.2). ``dim`` defaults to the family's and must match it."""
+        fam = family(task)
+        if dim is not None and dim != fam.dim:
+            raise ValueError(f"GraphSpec.for_task: the {task!r} family is {fam.dim}D, got dim={dim}")
+        g = fam.graph
+        return cls(
+            dim=fam.dim,
+            has_collider=g.has_collider,
+            collider_edges=g.collider_edges,
+            radius=g.radius,
+            max_neighbors=g.max_neighbors,
+            world_edges=world_edges,
+        )
 
     @property
     def node_types(self) -> tuple[str, ...]:
@@ -266,7 +275,7 @@ class AnchorGraphBuilder:
         self.spec = spec
 
     @classmethod
-    def for_task(cls, task: str, dim: int, world_edges: bool = False) -> AnchorGraphBuilder:
+    def for_task(cls, task: str, dim: int | None = None, world_edges: bool = False) -> AnchorGraphBuilder:
         return cls(GraphSpec.for_task(task, dim, world_edges=world_edges))
 
     def __call__(self, traj: Trajectory, anchor: int, dtype: torch.dtype = torch.float32) -> Graph:

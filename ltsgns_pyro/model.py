@@ -1,10 +1,17 @@
 """The LTS-GNS generative model as a Pyro model (SPEC §5; paper §4, eqs. for p_θ(y | x, z, G) p(z)).
 
-    z_l ~ p(z)                                   (N(0, I), or a fixed random GMM)      inside plate "tasks"
-    h   = MPN_θ(G_l)                              (encoder, independent of z)
-    ŷ(t) = ProDMP(decoder_θ(h, z_l))(t)           (whole trajectory from the anchor state)
-    y_c ~ N(ŷ(t_c), σ² I)                         (mesh context, site "context")
-    or   factor -½ Σ_c Chamfer(ŷ(t_c), P_c)/σ²    (point-cloud context, site "context")
+    plate "tasks" (size = all tasks of the id space, subsample = batch.task_ids):
+        z_l ~ p(z)                                 (N(0, I), or a fixed random GMM)
+        h   = MPN_θ(G_l)                            (encoder, independent of z)
+        ŷ(t) = ProDMP(decoder_θ(h, z_l))(t)         (whole trajectory from the anchor state)
+        y_c ~ N(ŷ(t_c), σ² I)                       (mesh context, site "context")
+        or   factor -½ Σ_c Chamfer(ŷ(t_c), P_c)/σ²  (point-cloud context, site "context")
+        trajectory = ŷ(t(steps))                     (deterministic site, when steps are requested)
+
+The task plate is Pyro's data-subsampling plate: ``pyro.plate("tasks", size=batch.num_tasks_total,
+subsample=batch.task_ids)``, so every site inside it is scaled by ``N / B`` and any guide that opens the same
+plate (``GMMGuide`` reads it from the model, autoguides take ``create_plates=model.task_plate``) estimates the
+ELBO of all N tasks from a batch.
 
 The model runs vectorised over leading sample dims of z: with ``z`` of shape ``[S, B, d]`` (an outer
 ``pyro.plate`` at dim -2, or conditioning) every site's log density has shape ``[S, B]``. The encoder result
@@ -12,33 +19,36 @@ The model runs vectorised over leading sample dims of z: with ``z`` of shape ``[
 :meth:`LTSGNS.target` returns the fast ``z -> log p̃(z)`` callable that inference uses.
 
 A task batch with no context frames is prior-only: the model samples z and adds no observation site, so
-the posterior equals the prior.
+the posterior equals the prior. ``observe=False`` samples the context instead of observing it (posterior
+predictive of the context through ``Predictive``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import NamedTuple
+from dataclasses import dataclass, fields, replace
+from typing import Any, NamedTuple
 
 import pyro
 import pyro.distributions as dist
 import torch
 from pyro.nn import PyroModule
 
-from ltsgns_pyro.data.pointcloud import boundary_edges
-from ltsgns_pyro.data.tasks import TaskBatch
+from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import GraphSpec, mesh_node_index
 from ltsgns_pyro.likelihood import chamfer_log_factor, gaussian_log_likelihood
 from ltsgns_pyro.nn import MessagePassingNetwork, NodeDecoder, ProDMP, TrajectoryHead
+from ltsgns_pyro.tasks import TaskBatch
 
 
-@dataclass
+@dataclass(frozen=True)
 class ModelConfig:
-    """Hyper-parameters of the model (defaults: the paper's plate setting, SPEC §4–5).
+    """Hyper-parameters of the model (defaults: the paper's plate setting, SPEC §4–5); frozen.
 
-    ``sigma`` is the observation noise of the likelihood used for inference (0.01). Meta-training may use
-    another σ for the θ loss (the reference used 1); the training loop passes it explicitly.
+    ``sigma`` is the observation noise of the likelihood of the Pyro model and of :meth:`LTSGNS.target`
+    (0.01); ``target(batch, sigma=...)`` takes another σ explicitly (the reference used σ = 1 for the θ loss).
+    ``tau_min``/``tau_range``: the decoder's ``tau = tau_min + tau_range · sigmoid(o)``; the ProDMP basis grid
+    covers ``tau >= tau_min``. :meth:`for_family` applies a task family's preset.
     """
 
     latent: int = 128
@@ -54,12 +64,32 @@ class ModelConfig:
     prior_seed: int = 0
     split_first_layer: bool = True
     auto_scale: bool = False
+    tau_min: float = 0.3
+    tau_range: float = 3.0
+
+    @classmethod
+    def for_family(cls, name: str, **overrides: Any) -> ModelConfig:
+        """The config of task family ``name``: its ``sigma`` and ``model_preset`` (``ltsgns_pyro.families``),
+        then ``overrides``; an unknown field raises ``ValueError`` naming it."""
+        fam = family(name)
+        values = {"sigma": fam.sigma, **fam.model_preset, **overrides}
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"ModelConfig.for_family({name!r}): unknown fields {unknown}")
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> ModelConfig:
+        """A copy with ``changes`` (validated again)."""
+        return replace(self, **changes)
 
     def __post_init__(self) -> None:
         if self.prior not in ("normal", "gmm"):
             raise ValueError(f"ModelConfig.prior: expected 'normal' or 'gmm', got {self.prior!r}")
         if self.sigma <= 0:
             raise ValueError(f"ModelConfig.sigma: must be positive, got {self.sigma}")
+        if self.tau_min <= 0 or self.tau_range <= 0:
+            raise ValueError(f"ModelConfig.tau_min/tau_range: must be positive, got {self.tau_min}, {self.tau_range}")
         for name in ("latent", "num_blocks", "repeats", "decoder_hidden", "num_basis"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ModelConfig.{name}: must be at least 1, got {getattr(self, name)}")
@@ -94,8 +124,10 @@ class LTSGNS(PyroModule):
             num_basis=cfg.num_basis,
             num_hidden_layers=cfg.decoder_layers,
             split_first_layer=cfg.split_first_layer,
+            tau_min=cfg.tau_min,
+            tau_range=cfg.tau_range,
         )
-        self.head = TrajectoryHead(ProDMP(num_basis=cfg.num_basis, auto_scale=cfg.auto_scale))
+        self.head = TrajectoryHead(ProDMP(num_basis=cfg.num_basis, auto_scale=cfg.auto_scale, tau_min=cfg.tau_min))
         if cfg.prior == "gmm":
             g = torch.Generator().manual_seed(cfg.prior_seed)
             self.register_buffer("prior_means", torch.randn(cfg.prior_components, cfg.z_dim, generator=g))
@@ -113,29 +145,13 @@ class LTSGNS(PyroModule):
         return dist.MixtureSameFamily(dist.Categorical(logits=torch.zeros(k, **f)), comp)
 
     # ---- deterministic parts ----------------------------------------------------------------------------
-    def check_batch(self, batch: TaskBatch) -> None:
-        """Clear errors for inconsistent task batches (node counts, NaN, times outside the trajectory)."""
-        n = batch.graph.num_mesh_nodes
-        if batch.anchor_pos.shape[0] != batch.graph.num_graphs or (n != batch.anchor_pos.shape[1]).any():
-            raise ValueError(
-                f"TaskBatch: anchor_pos {tuple(batch.anchor_pos.shape)} does not match the graphs' mesh node "
-                f"counts {n.tolist()}"
-            )
-        if batch.anchor_pos.shape[-1] != self.spec.dim:
-            raise ValueError(f"TaskBatch: positions have D={batch.anchor_pos.shape[-1]}, the model D={self.spec.dim}")
-        if not torch.isfinite(batch.anchor_pos).all():
-            raise ValueError("TaskBatch.anchor_pos: contains NaN or Inf")
-        if batch.context_pos is not None and not torch.isfinite(batch.context_pos).all():
-            raise ValueError("TaskBatch.context_pos: contains NaN or Inf")
-        t = batch.context_times
-        if t.numel() and (t.min() <= 0 or t.max() > 1 + 1e-6):
-            raise ValueError(
-                f"TaskBatch.context_times: must lie in (0, 1] (the anchor's future), got [{t.min():.3g}, {t.max():.3g}]"
-            )
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.parameters()).dtype
 
     def encode(self, batch: TaskBatch) -> Encoding:
         """Run the MPN once on the batched anchor graphs; keep the mesh-node latents ``[B, N, H]``."""
-        self.check_batch(batch)
+        batch.check_compatible(self.spec.dim, self.dtype)
         g = batch.graph
         h = self.encoder(g.node_features, g.edge_features, g.edge_index)
         return Encoding(h=h[mesh_node_index(g)])
@@ -147,6 +163,14 @@ class LTSGNS(PyroModule):
         params = self.decoder(encoding.h, None if z is None else z.to(encoding.h.dtype))
         return self.head(params, anchor_pos, times.to(encoding.h.dtype))
 
+    def _steps(self, batch: TaskBatch, steps: torch.Tensor | None) -> torch.Tensor:
+        if steps is None:
+            steps = batch.target_steps if batch.target_steps is not None else torch.arange(batch.num_steps + 1)
+        steps = torch.as_tensor(steps, device=batch.anchor_pos.device)
+        if steps.numel() and (steps.min() < 0 or steps.max() > batch.num_steps):
+            raise ValueError(f"steps: frames must lie in [0, {batch.num_steps}], got {steps.tolist()}")
+        return steps
+
     def predict(
         self,
         batch: TaskBatch,
@@ -154,19 +178,11 @@ class LTSGNS(PyroModule):
         steps: torch.Tensor | None = None,
         encoding: Encoding | None = None,
     ) -> torch.Tensor:
-        """Predicted mesh positions ``[..., B, Q, N, D]`` at absolute frames ``steps`` (default: anchor..T)."""
+        """Predicted mesh positions ``[..., B, Q, N, D]`` at absolute frames ``steps`` (default: the batch's
+        ``target_steps``, else every frame ``0..T``)."""
         encoding = encoding if encoding is not None else self.encode(batch)
-        if steps is None:
-            steps = batch.target_steps if batch.target_steps is not None else torch.arange(batch.num_steps + 1)
-        steps = torch.as_tensor(steps, device=batch.anchor_pos.device)
-        times = batch.times_of(steps.expand(batch.num_tasks, -1))
+        times = batch.times_of(self._steps(batch, steps).expand(batch.num_tasks, -1))
         return self.trajectory(encoding, z, batch.anchor_pos, times)
-
-    def surface_nodes(self, batch: TaskBatch) -> torch.Tensor:
-        """Mesh nodes compared with point clouds: the outline nodes in 2D, all recorded nodes in 3D."""
-        if self.spec.dim == 2:
-            return torch.as_tensor(boundary_edges(batch.faces).ravel(), device=batch.anchor_pos.device).unique()
-        return torch.arange(batch.anchor_pos.shape[1], device=batch.anchor_pos.device)
 
     def log_likelihood(
         self, batch: TaskBatch, z: torch.Tensor, encoding: Encoding | None = None, sigma: float | None = None
@@ -177,43 +193,84 @@ class LTSGNS(PyroModule):
             return torch.zeros(z.shape[:-1], dtype=z.dtype, device=z.device)
         encoding = encoding if encoding is not None else self.encode(batch)
         pred = self.trajectory(encoding, z, batch.anchor_pos, batch.context_times)  # [..., B, C, N, D]
+        return self._context_log_factor(batch, pred, sigma)
+
+    def _context_log_factor(self, batch: TaskBatch, pred: torch.Tensor, sigma: float) -> torch.Tensor:
         if batch.context_pos is not None:
             return gaussian_log_likelihood(pred, batch.context_pos, sigma)
-        nodes = self.surface_nodes(batch)
-        return chamfer_log_factor(pred[..., nodes, :], batch.point_clouds, batch.point_mask, sigma)
+        return chamfer_log_factor(pred[..., batch.surface_nodes, :], batch.point_clouds, batch.point_mask, sigma)
 
     # ---- the Pyro model ----------------------------------------------------------------------------------
-    def forward(self, batch: TaskBatch, encoding: Encoding | None = None) -> torch.Tensor:
-        """Pyro model: sample site ``"z"`` ``[B, d]`` in plate ``"tasks"``, observe site ``"context"``."""
-        with pyro.plate("tasks", batch.num_tasks, dim=-1):
+    def task_plate(self, batch: TaskBatch, *args: Any, **kwargs: Any) -> pyro.plate:
+        """The model's task plate for ``batch``: ``pyro.plate("tasks", size=num_tasks_total, subsample=task_ids)``.
+
+        Pass it to Pyro's autoguides so they follow the batch's subsample:
+        ``AutoNormal(model, create_plates=model.task_plate)``.
+        """
+        return pyro.plate("tasks", size=batch.num_tasks_total, subsample=batch.task_ids, dim=-1)
+
+    def forward(
+        self,
+        batch: TaskBatch,
+        encoding: Encoding | None = None,
+        steps: torch.Tensor | None = None,
+        observe: bool = True,
+    ) -> torch.Tensor:
+        """Pyro model: sample site ``"z"`` ``[B, d]`` in the task plate, observe site ``"context"``.
+
+        Args:
+            batch: the task batch (its ``task_ids`` are the plate's subsample of ``num_tasks_total`` tasks).
+            encoding: a precomputed :meth:`encode` result for this batch.
+            steps: absolute frames ``[Q]`` for the deterministic site ``"trajectory"`` ``[..., B, Q, N, D]`` (the
+                predicted mesh); default ``batch.target_steps`` (evaluation batches), no site if both are None.
+            observe: False samples ``"context"`` from ``Normal(ŷ(t_c), σ)`` over the mesh at the context
+                frames (``obs=None``) instead of scoring the data, so ``Predictive`` returns posterior-predictive
+                context samples ``[..., B, C, N, D]``; for point-cloud batches too (the Chamfer factor is not a
+                distribution one can sample).
+        """
+        if steps is None:
+            steps = batch.target_steps
+        with self.task_plate(batch) as ids:
+            if not torch.equal(ids.to(batch.task_ids.device), batch.task_ids):
+                raise ValueError(
+                    "the guide opened plate 'tasks' with other tasks than batch.task_ids (Pyro replays the guide's "
+                    "subsample into the model). AutoContinuous guides (AutoMultivariateNormal, AutoIAFNormal, ...) "
+                    "draw their own subsample and hold one joint latent for one batch shape: use them on a full, "
+                    "ordered batch of all tasks, or use GMMGuide or AutoNormal(model, create_plates=model.task_plate)"
+                )
             z = pyro.sample("z", self.prior())
-            if batch.context_size == 0:
+            if batch.context_size == 0 and steps is None:
                 return z
             encoding = encoding if encoding is not None else self.encode(batch)
-            pred = self.trajectory(encoding, z, batch.anchor_pos, batch.context_times)
-            if batch.context_pos is not None:
-                obs = dist.Normal(pred, self.config.sigma).to_event(3)
-                pyro.sample("context", obs, obs=batch.context_pos)
+            params = self.decoder(encoding.h, z.to(encoding.h.dtype))
+            if steps is not None:
+                times = batch.times_of(self._steps(batch, steps).expand(batch.num_tasks, -1))
+                pyro.deterministic("trajectory", self.head(params, batch.anchor_pos, times), event_dim=3)
+            if batch.context_size == 0:
+                return z
+            pred = self.head(params, batch.anchor_pos, batch.context_times.to(encoding.h.dtype))
+            if not observe:
+                pyro.sample("context", dist.Normal(pred, self.config.sigma).to_event(3))
+            elif batch.context_pos is not None:
+                pyro.sample("context", dist.Normal(pred, self.config.sigma).to_event(3), obs=batch.context_pos)
             else:
-                nodes = self.surface_nodes(batch)
-                pyro.factor(
-                    "context",
-                    chamfer_log_factor(pred[..., nodes, :], batch.point_clouds, batch.point_mask, self.config.sigma),
-                )
+                pyro.factor("context", self._context_log_factor(batch, pred, self.config.sigma))
         return z
 
     def target(self, batch: TaskBatch, sigma: float | None = None) -> Callable[[torch.Tensor], torch.Tensor]:
         """``z [..., B, d] -> log p̃(z) = log p(context | z) + log p(z)`` ``[..., B]`` with the encoder run once.
 
-        The fast path for inference: the returned callable reuses one :class:`Encoding` for every call.
-        Model parameters are not detached; call it under ``torch.no_grad``-free code and differentiate
-        with ``torch.autograd.grad(..., inputs=z)`` so no parameter accumulates ``.grad``.
+        The fast path for inference: the returned callable reuses one :class:`Encoding` for every call. Its
+        values are per task and unscaled (no ``N / B`` factor: that belongs to the ELBO of the plate). Use it
+        with ``GMMGuide.update(target=..., task_ids=batch.task_ids)``. Model parameters are not detached;
+        differentiate with ``torch.autograd.grad(..., inputs=z)`` so no parameter accumulates ``.grad``.
         """
+        batch.check_compatible(self.spec.dim, self.dtype)
         encoding = self.encode(batch) if batch.context_size else None
         prior = self.prior()
 
         def log_p_tilde(z: torch.Tensor) -> torch.Tensor:
-            zz = z.to(next(self.parameters()).dtype)
+            zz = z.to(self.dtype)
             ll = self.log_likelihood(batch, zz, encoding, sigma) if encoding is not None else 0.0
             return prior.log_prob(zz) + ll
 

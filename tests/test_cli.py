@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from ltsgns_pyro import cli
 from ltsgns_pyro.data import generate as gen
 from ltsgns_pyro.data.hdf5 import TrajectoryFile
+from ltsgns_pyro.families import FAMILIES
 from ltsgns_pyro.scenes import SimulationError
 
 
@@ -38,14 +41,14 @@ def test_same_seed_same_bytes_with_one_or_two_workers(plate_dir, tmp_path):
 
 def test_rejected_draws_are_replaced_and_recorded(tmp_path, monkeypatch):
     bad = gen.trajectory_seed(1, "train", 1)
-    real = gen.GENERATORS["plate"]
+    real = FAMILIES["plate"].generator
 
     def flaky(seed, nu="discrete"):
         if seed == bad:
             raise SimulationError(f"element 3 inverted (seed {seed})")
         return real(seed, nu=nu)
 
-    monkeypatch.setitem(gen.GENERATORS, "plate", flaky)
+    monkeypatch.setitem(FAMILIES, "plate", replace(FAMILIES["plate"], generator=flaky))
     gen.generate_dataset("plate", tmp_path, sizes=(2, 0, 0), seed=1, workers=1, progress=False)
     f = TrajectoryFile(tmp_path / "plate_train.h5")
     assert f[1].seed == gen.trajectory_seed(1, "train", 1, attempt=1)

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from fakes import grid_mesh
 
-from ltsgns_pyro.data.export import export_xdmf
 from ltsgns_pyro.data.hdf5 import (
     SCHEMA_VERSION,
     DatasetError,
@@ -20,6 +19,7 @@ from ltsgns_pyro.data.hdf5 import (
 )
 from ltsgns_pyro.data.pointcloud import boundary_edges, sample_point_cloud
 from ltsgns_pyro.scenes.trajectory import Trajectory
+from ltsgns_pyro.viz.export import export_xdmf
 
 
 def fake_trajectory(seed: int, steps: int = 5) -> Trajectory:

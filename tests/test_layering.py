@@ -11,12 +11,15 @@ ROOT = Path(__file__).resolve().parents[1]
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
     "scenes": set(),
-    "data": {"scenes"},
-    "graph": {"scenes"},
+    "families": {"scenes"},
+    "data": {"families", "scenes"},
+    "viz": set(),
     "nn": set(),
     "likelihood": set(),
-    "model": {"nn", "graph", "data", "scenes", "likelihood"},
-    "cli": {"model", "nn", "graph", "data", "scenes", "likelihood"},
+    "graph": {"families", "scenes"},
+    "tasks": {"graph", "data", "families", "scenes"},
+    "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
+    "cli": {"model", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"},
 }
 
 

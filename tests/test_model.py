@@ -12,10 +12,10 @@ from fakes import fake_plate
 from pyro import poutine
 from pyro.infer import Predictive, Trace_ELBO
 
-from ltsgns_pyro.data.tasks import TaskSet
 from ltsgns_pyro.graph import AnchorGraphBuilder
 from ltsgns_pyro.likelihood import chamfer_distance
 from ltsgns_pyro.model import LTSGNS, ModelConfig
+from ltsgns_pyro.tasks import TaskSet
 
 SMALL = ModelConfig(latent=16, num_blocks=2, repeats=1, decoder_hidden=16)
 
@@ -47,8 +47,8 @@ def site_shapes(model, batch, samples=None):
 def test_trace_shapes_with_and_without_samples(context):
     ts, model = make(context)
     batch = next(ts.test_batches(4))
-    assert site_shapes(model, batch) == {"z": (3,), "context": (3,)}
-    assert site_shapes(model, batch, samples=5) == {"z": (5, 3), "context": (5, 3)}
+    assert site_shapes(model, batch) == {"z": (3,), "context": (3,), "trajectory": (3,)}  # test batches: targets
+    assert site_shapes(model, batch, samples=5) == {"z": (5, 3), "context": (5, 3), "trajectory": (5, 3)}
 
 
 def test_target_reuses_encoder_and_matches_the_trace():
@@ -120,7 +120,8 @@ def test_predictive_and_elbo_with_a_simple_guide():
 def test_empty_context_is_prior_only():
     ts, model = make()
     batch = next(ts.test_batches(0))
-    assert site_shapes(model, batch) == {"z": (3,)}
+    assert site_shapes(model, batch) == {"z": (3,), "trajectory": (3,)}
+    assert site_shapes(model, replace(batch, target_steps=None, target_pos=None)) == {"z": (3,)}
     z = torch.randn(4, 3, 8)
     torch.testing.assert_close(model.target(batch)(z), dist.Normal(0, 1).log_prob(z).sum(-1))
 
@@ -128,7 +129,7 @@ def test_empty_context_is_prior_only():
 def test_gmm_prior_option():
     ts, model = make(config=replace(SMALL, prior="gmm"))
     batch = next(ts.test_batches(2))
-    assert site_shapes(model, batch, samples=3) == {"z": (3, 3), "context": (3, 3)}
+    assert site_shapes(model, batch, samples=3) == {"z": (3, 3), "context": (3, 3), "trajectory": (3, 3)}
     with pytest.raises(ValueError, match="ModelConfig.prior"):
         ModelConfig(prior="laplace")
 
@@ -156,14 +157,25 @@ def test_chamfer_equals_brute_force_and_handles_padding():
 
 
 def test_bad_input_is_named():
+    """The batch validates itself on construction; the model checks only that the batch fits it."""
     ts, model = make()
     batch = next(ts.test_batches(3))
-    bad = replace(batch, anchor_pos=batch.anchor_pos[:, :-1])
     with pytest.raises(ValueError, match="mesh node counts"):
-        model.encode(bad)
-    bad = replace(batch, anchor_pos=batch.anchor_pos * float("nan"))
+        replace(batch, anchor_pos=batch.anchor_pos[:, :-1])
     with pytest.raises(ValueError, match="anchor_pos: contains NaN"):
-        model.encode(bad)
-    bad = replace(batch, context_times=batch.context_times + 1.0)
+        replace(batch, anchor_pos=batch.anchor_pos * float("nan"))
     with pytest.raises(ValueError, match="context_times: must lie in"):
-        model.log_likelihood(bad, torch.zeros(3, 8))
+        replace(batch, context_times=batch.context_times + 1.0)
+    with pytest.raises(ValueError, match="task_ids: ids repeat"):
+        replace(batch, task_ids=torch.zeros(3, dtype=torch.long))
+    with pytest.raises(ValueError, match=r"task_ids: must be int64 ids in \[0, num_tasks_total=3\)"):
+        replace(batch, task_ids=batch.task_ids + 1)
+    with pytest.raises(ValueError, match=r"the batch is torch.float32 but the model's parameters are torch.float64"):
+        model.double()(batch)
+    model.float()
+    pred = model.double().predict(batch.to(dtype=torch.float64), torch.zeros(3, 8, dtype=torch.float64))
+    assert pred.dtype == torch.float64 and pred.shape == (3, 13, 16, 2)
+    with pytest.raises(ValueError, match="ModelConfig.tau_min"):
+        ModelConfig(tau_min=0.0)
+    with pytest.raises(AttributeError):
+        SMALL.sigma = 1.0  # frozen

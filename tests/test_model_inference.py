@@ -7,9 +7,9 @@ from fakes import fake_plate
 from pyro.infer import Predictive, Trace_ELBO
 
 from inference import GMMGuide, SemtruxConfig
-from ltsgns_pyro.data.tasks import TaskSet
 from ltsgns_pyro.graph import AnchorGraphBuilder
 from ltsgns_pyro.model import LTSGNS, ModelConfig
+from ltsgns_pyro.tasks import TaskSet
 
 SMALL = ModelConfig(latent=16, num_blocks=2, repeats=1, decoder_hidden=16, sigma=0.1)
 

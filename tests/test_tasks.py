@@ -7,8 +7,8 @@ import pytest
 import torch
 from fakes import fake_plate
 
-from ltsgns_pyro.data.tasks import TEST_CONTEXT_SIZES, TaskSet, batch_size_for
 from ltsgns_pyro.graph import AnchorGraphBuilder
+from ltsgns_pyro.tasks import TEST_CONTEXT_SIZES, TaskSet, batch_size_for
 
 
 def taskset(n=4, steps=40, **kw) -> TaskSet:

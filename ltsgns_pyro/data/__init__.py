@@ -1,1 +1,1 @@
-"""HDF5 datasets, meta-learning tasks, point clouds and meshio export (SPEC §2)."""
+"""HDF5 datasets, data-set generation and point clouds (SPEC §2)."""

@@ -1,7 +1,8 @@
 """Data-set generation: seeded trajectories for the train/val/test splits of one task (SPEC §1–2).
 
-Every trajectory's seed is derived from ``(base_seed, split, index)`` through ``numpy.random.SeedSequence``
-and stored with it, so any trajectory (and any whole file) can be regenerated bit for bit.
+Every trajectory's seed is derived from ``(base_seed, split, index, attempt)`` with the project's one seeding
+scheme (:func:`inference.rng.derive_seed`) and stored with it, so any trajectory (and any whole file) can be
+regenerated bit for bit.
 """
 
 from __future__ import annotations
@@ -11,15 +12,16 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 from tqdm.auto import tqdm
 
+from inference.rng import derive_seed
 from ltsgns_pyro.data.hdf5 import Normalization, write_trajectories
-from ltsgns_pyro.scenes import DEFAULT_SPLITS, GENERATORS, SimulationError
+from ltsgns_pyro.families import FAMILIES, family
+from ltsgns_pyro.scenes import SimulationError
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
 SPLITS = ("train", "val", "test")
-
+SEED_STREAM_TRAJECTORY = 1  # derive_seed(base, SEED_STREAM_TRAJECTORY, split, index, attempt)
 
 MAX_ATTEMPTS = 5
 
@@ -31,8 +33,7 @@ def trajectory_seed(base_seed: int, split: str, index: int, attempt: int = 0) ->
     """
     if split not in SPLITS:
         raise ValueError(f"trajectory_seed: split must be one of {SPLITS}, got {split!r}")
-    key = [int(base_seed), SPLITS.index(split), int(index)] + ([int(attempt)] if attempt else [])
-    return int(np.random.SeedSequence(key).generate_state(1, dtype=np.uint32)[0])
+    return derive_seed(base_seed, SEED_STREAM_TRAJECTORY, SPLITS.index(split), index, attempt) & 0xFFFFFFFF
 
 
 def _generate_one(job: tuple[str, int, str, int, str | float]) -> tuple[Trajectory, list[tuple[int, str]]]:
@@ -42,7 +43,7 @@ def _generate_one(job: tuple[str, int, str, int, str | float]) -> tuple[Trajecto
     for attempt in range(MAX_ATTEMPTS):
         seed = trajectory_seed(base_seed, split, index, attempt)
         try:
-            return GENERATORS[task](seed, nu=nu), rejected
+            return family(task).generator(seed, nu=nu), rejected
         except SimulationError as e:
             rejected.append((seed, str(e)))
     raise SimulationError(
@@ -77,9 +78,9 @@ def generate_dataset(
     replaced by the next derived seed (``trajectory_seed(..., attempt)``), the stored seed regenerates the
     stored trajectory, and the rejected seeds are listed in the file's ``rejected_seeds`` attribute.
     """
-    if task not in GENERATORS:
-        raise ValueError(f"task: unknown task {task!r}, expected one of {sorted(GENERATORS)}")
-    sizes = tuple(DEFAULT_SPLITS[task] if sizes is None else sizes)
+    if task not in FAMILIES:
+        raise ValueError(f"task: unknown task {task!r}, expected one of {sorted(FAMILIES)}")
+    sizes = tuple(family(task).default_splits if sizes is None else sizes)
     if len(sizes) != 3 or any(int(s) < 0 for s in sizes):
         raise ValueError(f"sizes: expected three non-negative integers TRAIN,VAL,TEST, got {sizes}")
     if workers < 1:

@@ -8,8 +8,8 @@ File layout (``schema_version`` 1)::
     /traj_00000/mesh_pos      [T+1, N, D] float64, world units
     /traj_00000/faces         [F, 3] int64
     /traj_00000/edges         [E, 2] int64
-    /traj_00000/collider_pos  [T+1, M, D] (plate)  or  gripper_pos (tissue)
-    /traj_00000/collider_faces[Fc, 3] int64 (plate only)
+    /traj_00000/collider_pos  [T+1, M, D] (plate)  or  gripper_pos (tissue): TaskFamily.kinematic_name
+    /traj_00000/collider_faces[Fc, 3] int64 (families with TaskFamily.stores_collider_faces: plate)
     /traj_00000/poisson_ratio, youngs_modulus, seed    scalars
     /traj_00000               attrs: the scalar scene parameters
 
@@ -29,12 +29,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ltsgns_pyro.scenes.trajectory import TASKS, Trajectory
+from ltsgns_pyro.families import FAMILIES, family
+from ltsgns_pyro.scenes.trajectory import Trajectory
 
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 1
 GENERATOR_VERSION = "1"
-_KINEMATIC_NAME = {"plate": "collider_pos", "tissue": "gripper_pos"}
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
 
@@ -89,8 +89,9 @@ def write_trajectories(
 ) -> Path:
     """Write ``trajectories`` to ``path`` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
-    if task not in TASKS:
-        raise ValueError(f"write_trajectories: task must be one of {TASKS}, got {task!r}")
+    if task not in FAMILIES:
+        raise ValueError(f"write_trajectories: task must be one of {tuple(FAMILIES)}, got {task!r}")
+    fam = family(task)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -119,8 +120,8 @@ def write_trajectories(
                 g.create_dataset("mesh_pos", data=tr.mesh_pos.astype(np.float64))
                 g.create_dataset("faces", data=tr.faces.astype(np.int64))
                 g.create_dataset("edges", data=tr.edges.astype(np.int64))
-                g.create_dataset(_KINEMATIC_NAME[task], data=tr.collider_pos.astype(np.float64))
-                if task == "plate":
+                g.create_dataset(fam.kinematic_name, data=tr.collider_pos.astype(np.float64))
+                if fam.stores_collider_faces:
                     g.create_dataset("collider_faces", data=tr.collider_faces.astype(np.int64))
                 g.create_dataset("poisson_ratio", data=float(tr.poisson_ratio))
                 g.create_dataset("youngs_modulus", data=float(tr.youngs_modulus))
@@ -162,7 +163,7 @@ class TrajectoryFile:
                 " regenerate the data with `ltsgns generate`"
             )
         self.task = str(attrs["task"])
-        if self.task not in TASKS:
+        if self.task not in FAMILIES:
             raise DatasetError(f"{self.path}: unknown task {self.task!r}")
         self.split = str(attrs.get("split", ""))
         self.attrs = attrs
@@ -193,7 +194,7 @@ class TrajectoryFile:
 
     def _read(self, index: int) -> Trajectory:
         name = self._names[index]
-        kin = _KINEMATIC_NAME[self.task]
+        kin = family(self.task).kinematic_name
         with h5py.File(self.path, "r") as f:
             g = f[name]
             missing = [k for k in (*_REQUIRED, kin) if k not in g]

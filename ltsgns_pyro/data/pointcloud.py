@@ -12,7 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-DEFAULT_POINTS = {2: 600, 3: 850}
+from ltsgns_pyro.families import FAMILIES
+
+# Points per cloud when a caller gives none: the registry's value for the dimension (600 plate, 850 tissue).
+# ``TaskSet`` always passes its family's ``points_per_cloud`` explicitly.
+DEFAULT_POINTS = {f.dim: f.points_per_cloud for f in FAMILIES.values()}
 
 
 def boundary_edges(faces: np.ndarray) -> np.ndarray:

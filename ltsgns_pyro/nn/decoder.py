@@ -34,8 +34,9 @@ class NodeDecoder(nn.Module):
     """``MLP([h_n, z]) -> (w [D, W], g [D], tau)`` per mesh node (SPEC §4).
 
     The MLP is ``Linear(H + d, hidden) -> LeakyReLU -> [Linear(hidden, hidden) -> LeakyReLU]*
-    -> Linear(hidden, D (W + 1) + 1)`` with ``num_hidden_layers`` hidden layers (default 2); hidden = 128
-    (plate) or 256 (tissue). ``tau = tau_min + tau_range * sigmoid(o)`` (0.3 + 3 sigmoid(o)).
+    -> Linear(hidden, D (W + 1) + 1)`` with ``num_hidden_layers`` hidden layers (default 2) of width
+    ``hidden`` (``ModelConfig.decoder_hidden``). ``tau = tau_min + tau_range * sigmoid(o)``; the model passes
+    ``ModelConfig.tau_min`` / ``tau_range`` (0.3 + 3 sigmoid(o)).
     ``z_dim = 0`` gives a z-free decoder (MGN(MP)); then pass ``z=None``.
 
     ``forward(h, z, batch=None)``:

@@ -8,6 +8,7 @@ import pyro
 import pyro.distributions as dist
 import pytest
 import torch
+from pyro import poutine
 from pyro.infer import Predictive, Trace_ELBO
 
 from inference.guide import GMMGuide
@@ -68,8 +69,8 @@ def test_update_of_a_subset_touches_only_those_rows(problem):
     guide.update(A[:3], y[:3], sigma, mask[:3], num_iters=2, task_ids=ids)
     changed = (guide.means != before).flatten(1).any(-1)
     assert changed[ids].all() and changed.sum() == 3
-    with guide.select(ids):
-        assert guide(A[:3], y[:3], sigma, mask[:3]).shape == (3, 8)
+    with pytest.raises(ValueError, match=r"plate 'tasks' has size 3 but this GMMGuide's table has 100 rows"):
+        guide(A[:3], y[:3], sigma, mask[:3])
 
 
 def test_callable_target_matches_the_model_path(problem):
@@ -147,3 +148,34 @@ def test_bad_inputs_give_clear_errors(problem):
         SemtruxConfig.variant("NOPE")
     with pytest.raises(ValueError, match="samples_per_component >= 2"):
         SemtruxConfig(samples_per_component=1)
+
+
+def _subsampled_model(x, y, ids=None, subsample_size=None):
+    with pyro.plate("tasks", x.shape[0], subsample=ids, subsample_size=subsample_size) as idx:
+        z = pyro.sample("z", dist.Normal(torch.zeros(2), 1.0).to_event(1))
+        pyro.sample("y", dist.Normal(z[..., :1] * x[idx] + z[..., 1:], 0.1).to_event(1), obs=y[idx])
+
+
+def test_guide_follows_a_subsampling_plate_given_or_drawn():
+    g = torch.Generator().manual_seed(0)
+    x = torch.linspace(-1, 1, 4).expand(10, 4)
+    y = 0.3 * x + 0.1 * torch.randn(10, 4, generator=g)
+    guide = GMMGuide(_subsampled_model, 10, config=SemtruxConfig(num_components=2, dim=2), seed=0)
+    ids = torch.tensor([7, 2, 5])
+    guide.update(x, y, ids, num_iters=3)  # rows read from the plate; the plate's N/B factor is divided out
+    ref = GMMGuide(_subsampled_model, 10, config=SemtruxConfig(num_components=2, dim=2), seed=0)
+
+    def fast(z):  # per-task log p~ of rows ids, unscaled
+        lik = dist.Normal(z[..., :1] * x[ids] + z[..., 1:], 0.1).log_prob(y[ids]).sum(-1)
+        return dist.Normal(0.0, 1.0).log_prob(z).sum(-1) + lik
+
+    ref.update(num_iters=3, target=fast, task_ids=ids)
+    torch.testing.assert_close(guide.means, ref.means, rtol=1e-6, atol=1e-7)  # model path runs in float32
+    tr = poutine.trace(guide).get_trace(x, y, ids)
+    assert tr.nodes["z"]["scale"] == 10 / 3 and tr.nodes["z"]["value"].shape == (3, 2)
+    # a plate that draws its own subsample: the guide draws it and Pyro replays it into the model
+    gtr = poutine.trace(guide).get_trace(x, y, None, 4)
+    mtr = poutine.trace(poutine.replay(_subsampled_model, trace=gtr)).get_trace(x, y, None, 4)
+    assert torch.equal(gtr.nodes["tasks"]["value"], mtr.nodes["tasks"]["value"]) and mtr.nodes["z"]["scale"] == 2.5
+    with pytest.raises(ValueError, match="draws a new subsample on every call"):
+        guide.update(x, y, None, 4)

@@ -1,6 +1,6 @@
 """Pictures of trajectories: the mesh (and collider/gripper) at a few frames, optionally with a prediction.
 
-Used by ``ltsgns show`` and the evaluation report. Files are written atomically (temporary file, rename).
+Used by ``ltsgns show``. Files are written atomically (temporary file, rename).
 """
 
 from __future__ import annotations

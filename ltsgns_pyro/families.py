@@ -1,0 +1,119 @@
+"""One typed registry of task families: everything task-specific lives here (SPEC §0–3).
+
+A :class:`TaskFamily` says how a family's data are generated and stored, how its graphs are connected,
+what its point clouds look like and which model settings it uses. Every other module reads these
+entries (HDF5 dataset names, graph spec, tasks and point clouds, the model's surface nodes, the CLI), so a
+third task family is one new entry in :data:`FAMILIES` (plus its scene generator in ``ltsgns_pyro.scenes``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Literal
+
+from ltsgns_pyro.scenes import generate_plate, generate_tissue
+from ltsgns_pyro.scenes.trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class GraphSettings:
+    """How a family's anchor graphs are connected (SPEC §3; read by ``ltsgns_pyro.graph.GraphSpec``).
+
+    Attributes:
+        has_collider: the scene has a kinematic object (collider or gripper) that becomes graph nodes.
+        collider_edges: connect the kinematic nodes along their own triangles (plate disk).
+        radius: kinematic–mesh edges for pairs closer than this (normalised coordinates).
+        max_neighbors: at most this many (nearest) mesh nodes per kinematic node.
+    """
+
+    has_collider: bool = True
+    collider_edges: bool = False
+    radius: float = 0.3
+    max_neighbors: int = 100
+
+
+@dataclass(frozen=True)
+class TaskFamily:
+    """One task family (SPEC §1–5).
+
+    Attributes:
+        name: the family's name (``Trajectory.task``, the HDF5 ``task`` attribute, the CLI argument).
+        dim: world dimension D.
+        generator: ``generator(seed, nu=...) -> Trajectory``, one seeded ground-truth trajectory.
+        default_splits: trajectories per split (train, val, test), the paper's sizes.
+        kinematic_name: HDF5 dataset name of the kinematic object's positions.
+        stores_collider_faces: the kinematic object has triangles worth storing (``collider_faces``).
+        graph: graph connectivity, see :class:`GraphSettings`.
+        points_per_cloud: points in one point-cloud context frame.
+        collider_occludes: in point clouds, the kinematic object (a disk: centre plus rim) hides the outline
+            behind it.
+        surface: mesh nodes compared with point clouds: ``"outline"`` (boundary nodes of a 2D mesh) or
+            ``"all"`` (every recorded node, e.g. a recorded 3D surface).
+        sigma: observation noise of the likelihood used for inference.
+        model_preset: overrides of ``ltsgns_pyro.model.ModelConfig`` fields for this family.
+    """
+
+    name: str
+    dim: int
+    generator: Callable[..., Trajectory]
+    default_splits: tuple[int, int, int]
+    kinematic_name: str
+    stores_collider_faces: bool
+    graph: GraphSettings
+    points_per_cloud: int
+    collider_occludes: bool
+    surface: Literal["outline", "all"]
+    sigma: float = 0.01
+    model_preset: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ValueError(f"TaskFamily.dim: expected 2 or 3, got {self.dim}")
+        if self.surface not in ("outline", "all"):
+            raise ValueError(f"TaskFamily.surface: expected 'outline' or 'all', got {self.surface!r}")
+        if len(self.default_splits) != 3 or min(self.default_splits) < 0:
+            raise ValueError(f"TaskFamily.default_splits: expected three sizes >= 0, got {self.default_splits}")
+        if self.points_per_cloud < 1 or self.sigma <= 0:
+            raise ValueError(f"TaskFamily {self.name!r}: points_per_cloud and sigma must be positive")
+        object.__setattr__(self, "model_preset", MappingProxyType(dict(self.model_preset)))
+
+
+FAMILIES: dict[str, TaskFamily] = {
+    f.name: f
+    for f in (
+        TaskFamily(
+            name="plate",
+            dim=2,
+            generator=generate_plate,
+            default_splits=(675, 135, 135),
+            kinematic_name="collider_pos",
+            stores_collider_faces=True,
+            graph=GraphSettings(has_collider=True, collider_edges=True, radius=0.3),
+            points_per_cloud=600,
+            collider_occludes=True,
+            surface="outline",
+        ),
+        TaskFamily(
+            name="tissue",
+            dim=3,
+            generator=generate_tissue,
+            default_splits=(600, 120, 120),
+            kinematic_name="gripper_pos",
+            stores_collider_faces=False,
+            graph=GraphSettings(has_collider=True, collider_edges=False, radius=0.2),
+            points_per_cloud=850,
+            collider_occludes=False,
+            surface="all",
+        ),
+    )
+}
+
+
+def family(name: str) -> TaskFamily:
+    """The registry entry ``name``; ``ValueError`` naming the known families otherwise."""
+    try:
+        return FAMILIES[name]
+    except KeyError:
+        raise ValueError(f"unknown task family {name!r}; known families: {', '.join(sorted(FAMILIES))}") from None

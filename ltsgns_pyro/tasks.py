@@ -1,0 +1,444 @@
+"""Meta-learning tasks and batches, typed with the graphs they carry (SPEC §0, §2).
+
+A *task* is a trajectory seen from an anchor frame ``t0``: the anchor graph (mesh at ``t0``, rest mesh for
+mesh-space edge features, kinematic object and its velocity) plus ``C`` context frames from the anchor's
+future, given as mesh states or as point clouds. Time is measured in trajectory time
+``t = (step - t0) / T`` (``T`` = recorded steps), so a whole trajectory spans ``t ∈ [0, 1]``.
+
+**Task ids.** Each task has an id in one of two separate id spaces, and a batch says which
+(``TaskBatch.id_space``) and how large it is (``TaskBatch.num_tasks_total``, the size of the model's
+``pyro.plate("tasks", size=num_tasks_total, subsample=task_ids)``):
+
+* ``"train"``: auxiliary training tasks, id ``traj * num_anchors + t0`` in ``[0, TaskSet.num_train_tasks)``.
+* ``"test"``: anchor-0 evaluation tasks, id ``traj`` in ``[0, TaskSet.num_test_tasks) = [0, len(TaskSet))``.
+
+A guide table for all training tasks has ``num_train_tasks`` rows; test tasks get their own table of
+``num_test_tasks`` rows. A guide whose table does not match the batch's plate size raises.
+
+* Training: for every training trajectory, auxiliary tasks with anchors ``t0 = 0..29``. Each batch draws
+  one ``C ~ U{1..29}``; the batch size is ``floor(batch_cost / (0.8 + 0.2·C))`` (paper appendix). Context sets
+  are resampled every epoch by default; ``resample=False`` draws one fixed permutation of each task's future
+  once (as the reference code did) and uses its first ``C`` steps.
+* Test: anchor 0, ``C ∈ {1, 5, 10, 20, 30}``, context drawn with a seed per (trajectory, C).
+
+If a drawn ``C`` exceeds the future of some task in the batch (late anchors in short trajectories), the
+batch uses the smallest future length of its tasks instead; the batch size still follows the drawn ``C``.
+
+Seeds: every draw derives its seed with :func:`inference.rng.derive_seed` from the user's ``seed``, a
+stream constant below and the draw's keys (epoch, trajectory, anchor, frame, C).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Literal
+
+import numpy as np
+import torch
+
+from inference.rng import derive_seed
+from ltsgns_pyro.data.hdf5 import TrajectoryFile
+from ltsgns_pyro.data.pointcloud import boundary_edges, sample_point_cloud
+from ltsgns_pyro.families import TaskFamily, family
+from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, batch_graphs
+from ltsgns_pyro.scenes.trajectory import Trajectory
+
+TEST_CONTEXT_SIZES = (1, 5, 10, 20, 30)
+ID_SPACES = ("train", "test")
+
+# derive_seed stream constants (one per kind of draw)
+STREAM_TRAIN_EPOCH = 11  # (seed, stream, epoch): task order and context sizes of an epoch
+STREAM_FIXED_CONTEXT = 12  # (seed, stream, traj, anchor): the fixed context permutation (resample=False)
+STREAM_TEST_CONTEXT = 13  # (seed, stream, traj, C): test context frames
+STREAM_CLOUD = 14  # (seed, stream, epoch or -1 for test, traj, frame): one point cloud
+
+
+def batch_size_for(context_size: int, batch_cost: float) -> int:
+    """``floor(batch_cost / (0.8 + 0.2·C))``, at least 1 (paper appendix, SPEC §2)."""
+    return max(1, int(np.floor(batch_cost / (0.8 + 0.2 * context_size) + 1e-9)))
+
+
+@dataclass(frozen=True)
+class TaskBatch:
+    """A batch of B tasks with one context size C (mesh nodes N, dimension D); validates itself on creation.
+
+    Attributes:
+        graph: batched anchor graphs.
+        anchor_pos: ``[B, N, D]`` mesh positions at the anchor (ProDMP initial state).
+        anchor_steps: ``[B]`` anchor frames ``t0``.
+        context_steps: ``[B, C]`` absolute frame indices of the context.
+        context_times: ``[B, C]`` trajectory times ``(step - t0) / T``.
+        context_pos: ``[B, C, N, D]`` context mesh states, or None for point-cloud context.
+        point_clouds: ``[B, C, P, D]`` padded point clouds, or None; ``point_mask`` ``[B, C, P]`` marks real points.
+        task_ids: ``[B]`` distinct ids in ``[0, num_tasks_total)`` of the id space ``id_space`` (module docstring):
+            the subsample of the model's task plate and the rows of a guide's table.
+        num_tasks_total: size of the id space (the task plate's ``size``).
+        id_space: ``"train"`` or ``"test"``.
+        traj_index: ``[B]`` trajectory index in the task set.
+        target_pos: ``[B, Q, N, D]`` ground truth at ``target_steps`` (evaluation), or None.
+        target_steps: ``[Q]`` absolute frames of ``target_pos`` (shared across the batch).
+        num_steps: T, the recorded steps of the trajectories.
+        faces: ``[F, 3]`` mesh triangles (shared by all tasks: same mesh topology per task family).
+        surface_nodes: ``[Ns]`` mesh nodes compared with point clouds (the family's ``surface``), computed once.
+        family: the task family's name (``ltsgns_pyro.families``).
+    """
+
+    graph: Graph
+    anchor_pos: torch.Tensor
+    anchor_steps: torch.Tensor
+    context_steps: torch.Tensor
+    context_times: torch.Tensor
+    context_pos: torch.Tensor | None
+    point_clouds: torch.Tensor | None
+    point_mask: torch.Tensor | None
+    task_ids: torch.Tensor
+    num_tasks_total: int
+    id_space: Literal["train", "test"]
+    traj_index: torch.Tensor
+    target_pos: torch.Tensor | None
+    target_steps: torch.Tensor | None
+    num_steps: int
+    faces: np.ndarray
+    surface_nodes: torch.Tensor
+    family: str
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def num_tasks(self) -> int:
+        return int(self.anchor_pos.shape[0])
+
+    @property
+    def context_size(self) -> int:
+        return int(self.context_times.shape[1])
+
+    @property
+    def dim(self) -> int:
+        return int(self.anchor_pos.shape[-1])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.anchor_pos.dtype
+
+    def validate(self) -> None:
+        """Clear errors, naming the field, for inconsistent batches (shapes, NaN, times, task ids)."""
+        B = self.anchor_pos.shape[0]
+        if self.anchor_pos.ndim != 3:
+            raise ValueError(f"TaskBatch.anchor_pos: expected [B, N, D], got {tuple(self.anchor_pos.shape)}")
+        n = self.graph.num_mesh_nodes
+        if self.graph.num_graphs != B or (n != self.anchor_pos.shape[1]).any():
+            raise ValueError(
+                f"TaskBatch.anchor_pos: {tuple(self.anchor_pos.shape)} does not match the graphs' mesh node "
+                f"counts {n.tolist()}"
+            )
+        if not torch.isfinite(self.anchor_pos).all():
+            raise ValueError("TaskBatch.anchor_pos: contains NaN or Inf")
+        for name in ("anchor_steps", "task_ids", "traj_index"):
+            if tuple(getattr(self, name).shape) != (B,):
+                raise ValueError(f"TaskBatch.{name}: expected shape [{B}], got {tuple(getattr(self, name).shape)}")
+        C = self.context_times.shape[-1]
+        if self.context_times.shape != (B, C) or self.context_steps.shape != (B, C):
+            raise ValueError(
+                f"TaskBatch.context_times/context_steps: expected [{B}, C], got {tuple(self.context_times.shape)} "
+                f"and {tuple(self.context_steps.shape)}"
+            )
+        t = self.context_times
+        if t.numel() and (t.min() <= 0 or t.max() > 1 + 1e-6):
+            raise ValueError(
+                f"TaskBatch.context_times: must lie in (0, 1] (the anchor's future), got [{t.min():.3g}, {t.max():.3g}]"
+            )
+        if self.context_pos is not None:
+            if tuple(self.context_pos.shape) != (B, C, *self.anchor_pos.shape[1:]):
+                raise ValueError(f"TaskBatch.context_pos: expected [B, C, N, D], got {tuple(self.context_pos.shape)}")
+            if not torch.isfinite(self.context_pos).all():
+                raise ValueError("TaskBatch.context_pos: contains NaN or Inf")
+        if (self.point_clouds is None) != (self.point_mask is None):
+            raise ValueError("TaskBatch.point_clouds and point_mask: give both or neither")
+        if self.point_clouds is not None and not torch.isfinite(self.point_clouds).all():
+            raise ValueError("TaskBatch.point_clouds: contains NaN or Inf")
+        if self.id_space not in ID_SPACES:
+            raise ValueError(f"TaskBatch.id_space: expected one of {ID_SPACES}, got {self.id_space!r}")
+        ids = self.task_ids
+        if ids.dtype != torch.long or (B and (ids.min() < 0 or ids.max() >= self.num_tasks_total)):
+            raise ValueError(
+                f"TaskBatch.task_ids: must be int64 ids in [0, num_tasks_total={self.num_tasks_total}) of the "
+                f"{self.id_space!r} id space"
+            )
+        if ids.unique().numel() != B:
+            raise ValueError("TaskBatch.task_ids: ids repeat within the batch (a task plate subsample is distinct)")
+
+    def check_compatible(self, dim: int, dtype: torch.dtype) -> None:
+        """Raise ``ValueError`` if this batch does not fit a model of dimension ``dim`` and parameter ``dtype``."""
+        if self.dim != dim:
+            raise ValueError(f"TaskBatch: positions have D={self.dim}, the model D={dim}")
+        if self.dtype != dtype:
+            raise ValueError(
+                f"TaskBatch: the batch is {self.dtype} but the model's parameters are {dtype}; build the TaskSet "
+                f"with dtype={dtype} or convert the batch with batch.to(dtype={dtype})"
+            )
+
+    def times_of(self, steps: torch.Tensor) -> torch.Tensor:
+        """Trajectory times ``[B, Q]`` of absolute frames ``steps`` (``[Q]`` or ``[B, Q]``) for every task."""
+        steps = steps.to(self.anchor_pos.dtype)
+        return (steps - self.anchor_steps.unsqueeze(-1).to(steps.dtype)) / self.num_steps
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> TaskBatch:
+        """Move tensors to ``device``; float tensors (positions, times, graph features) optionally to ``dtype``."""
+        changes = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                changes[f.name] = v.to(device=device, dtype=dtype if v.is_floating_point() else None)
+        changes["graph"] = self.graph.to(device, dtype)
+        return replace(self, **changes)
+
+
+class TaskSet:
+    """The trajectories of one split, turned into tasks and batches (graphs built lazily and cached).
+
+    Args:
+        source: a :class:`TrajectoryFile` (normalised) or a list of normalised trajectories (one family).
+        graphs: the anchor-graph builder (default: the family's, ``AnchorGraphBuilder.for_task(family)``).
+        context: ``"mesh"`` or ``"pointcloud"``.
+        num_anchors: anchors per trajectory for training tasks (30 in the paper).
+        point_noise: noise std of point-cloud context; ``num_points`` points per cloud (default: the
+            family's ``points_per_cloud``, 600 plate / 850 tissue).
+        dtype: float dtype of the tensors.
+    """
+
+    def __init__(
+        self,
+        source: TrajectoryFile | Sequence[Trajectory],
+        graphs: AnchorGraphBuilder | None = None,
+        context: str = "mesh",
+        num_anchors: int = 30,
+        point_noise: float = 0.0,
+        num_points: int | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.trajectories = list(source)
+        if not self.trajectories:
+            raise ValueError("TaskSet: the source holds no trajectories")
+        if context not in ("mesh", "pointcloud"):
+            raise ValueError(f"TaskSet.context: expected 'mesh' or 'pointcloud', got {context!r}")
+        first = self.trajectories[0]
+        for i, tr in enumerate(self.trajectories):
+            if tr.mesh_pos.shape != first.mesh_pos.shape or tr.collider_pos.shape != first.collider_pos.shape:
+                raise ValueError(
+                    f"TaskSet: trajectory {i} has mesh {tr.mesh_pos.shape}/collider {tr.collider_pos.shape}, "
+                    f"trajectory 0 has {first.mesh_pos.shape}/{first.collider_pos.shape}: one task family needs one "
+                    "mesh size and length"
+                )
+            if tr.task != first.task:
+                raise ValueError(f"TaskSet: trajectory {i} is a {tr.task!r} trajectory, trajectory 0 {first.task!r}")
+            if not np.isfinite(tr.mesh_pos).all():
+                raise ValueError(f"TaskSet: trajectory {i} has NaN or Inf positions")
+        self.task = first.task
+        self.family: TaskFamily = family(first.task)
+        self.graphs = graphs if graphs is not None else AnchorGraphBuilder.for_task(self.task)
+        if self.graphs.spec.dim != first.dim:
+            raise ValueError(f"TaskSet.graphs: the builder's spec is {self.graphs.spec.dim}D, the data {first.dim}D")
+        self.context = context
+        self.num_steps = first.num_steps
+        self.num_anchors = min(num_anchors, self.num_steps)
+        self.point_noise = point_noise
+        self.num_points = self.family.points_per_cloud if num_points is None else int(num_points)
+        self.dtype = dtype
+        self.faces = first.faces
+        if self.family.surface == "outline":
+            self.surface_nodes = torch.as_tensor(boundary_edges(self.faces).ravel()).unique()
+        else:
+            self.surface_nodes = torch.arange(first.mesh_pos.shape[1])
+        self._graphs: dict[tuple[int, int], Graph] = {}
+        self._pos = [torch.as_tensor(tr.mesh_pos, dtype=dtype) for tr in self.trajectories]
+
+    def __len__(self) -> int:
+        return len(self.trajectories)
+
+    @property
+    def num_train_tasks(self) -> int:
+        """Size of the ``"train"`` id space: ``len(self) * num_anchors``."""
+        return len(self) * self.num_anchors
+
+    @property
+    def num_test_tasks(self) -> int:
+        """Size of the ``"test"`` id space: one anchor-0 task per trajectory."""
+        return len(self)
+
+    def num_tasks_in(self, id_space: str) -> int:
+        """Size of the id space ``"train"`` or ``"test"`` (rows a guide table for it needs)."""
+        if id_space not in ID_SPACES:
+            raise ValueError(f"id_space: expected one of {ID_SPACES}, got {id_space!r}")
+        return self.num_train_tasks if id_space == "train" else self.num_test_tasks
+
+    def task_ids(self, traj_index: Sequence[int], anchors: Sequence[int], id_space: str) -> torch.Tensor:
+        """Ids of tasks ``(traj, anchor)``: ``traj * num_anchors + anchor`` (train) or ``traj`` (test, anchor 0)."""
+        t, a = torch.as_tensor(list(traj_index), dtype=torch.long), torch.as_tensor(list(anchors), dtype=torch.long)
+        if id_space == "train":
+            if len(a) and (a.min() < 0 or a.max() >= self.num_anchors):
+                raise ValueError(f"task_ids: training anchors must lie in [0, {self.num_anchors}), got {a.tolist()}")
+            return t * self.num_anchors + a
+        if id_space == "test":
+            if (a != 0).any():
+                raise ValueError(f"task_ids: test tasks are anchored at frame 0, got anchors {a.tolist()}")
+            return t
+        raise ValueError(f"id_space: expected one of {ID_SPACES}, got {id_space!r}")
+
+    def graph(self, traj: int, anchor: int) -> Graph:
+        """The anchor graph of trajectory ``traj`` at frame ``anchor`` (cached)."""
+        key = (traj, anchor)
+        if key not in self._graphs:
+            self._graphs[key] = self.graphs(self.trajectories[traj], anchor, self.dtype)
+        return self._graphs[key]
+
+    def _clouds(self, traj: int, steps: np.ndarray, seed: int, epoch: int) -> torch.Tensor:
+        tr = self.trajectories[traj]
+        out = []
+        for s in steps:
+            kw = {}
+            if self.family.collider_occludes:
+                c = tr.collider_pos[s]
+                kw = dict(collider_center=c[0], collider_radius=float(np.linalg.norm(c - c[0], axis=1).max()))
+            out.append(
+                sample_point_cloud(
+                    tr.mesh_pos[s],
+                    tr.faces,
+                    num_points=self.num_points,
+                    noise_std=self.point_noise,
+                    seed=derive_seed(seed, STREAM_CLOUD, epoch, traj, int(s)),
+                    **kw,
+                )
+            )
+        return torch.as_tensor(np.stack(out), dtype=self.dtype)
+
+    def make_batch(
+        self,
+        traj_index: Sequence[int],
+        anchors: Sequence[int],
+        context_steps: np.ndarray,
+        id_space: str = "test",
+        target_steps: Sequence[int] | None = None,
+        seed: int = 0,
+        epoch: int = -1,
+    ) -> TaskBatch:
+        """Assemble a batch from explicit trajectory indices, anchors and ``[B, C]`` context frames.
+
+        Task ids follow ``id_space`` (:meth:`task_ids`); point clouds are seeded by ``(seed, epoch, traj, frame)``
+        (``epoch=-1`` for test tasks).
+        """
+        traj_index = [int(i) for i in traj_index]
+        anchors = [int(a) for a in anchors]
+        ctx = np.asarray(context_steps, dtype=np.int64).reshape(len(traj_index), -1)
+        for b, (i, a) in enumerate(zip(traj_index, anchors, strict=True)):
+            if not 0 <= i < len(self):
+                raise ValueError(f"make_batch: trajectory index {i} outside [0, {len(self)})")
+            if not 0 <= a <= self.num_steps:
+                raise ValueError(f"make_batch: anchor {a} outside the trajectory [0, {self.num_steps}]")
+            if ctx.shape[1] and (ctx[b].min() <= a or ctx[b].max() > self.num_steps):
+                raise ValueError(
+                    f"make_batch: context frames {ctx[b].tolist()} of task {b} must lie in the anchor's future "
+                    f"({a}, {self.num_steps}]"
+                )
+            if len(np.unique(ctx[b])) != ctx.shape[1]:
+                raise ValueError(f"make_batch: context frames of task {b} repeat: {ctx[b].tolist()}")
+        ids = self.task_ids(traj_index, anchors, id_space)
+        ti = torch.as_tensor(traj_index, dtype=torch.long)
+        a_t = torch.as_tensor(anchors, dtype=torch.long)
+        c_t = torch.as_tensor(ctx)
+        pos = torch.stack([self._pos[i] for i in traj_index])  # [B, T+1, N, D]
+        anchor_pos = pos[torch.arange(len(ti)), a_t]
+        context_pos = pos[torch.arange(len(ti)).unsqueeze(1), c_t] if self.context == "mesh" else None
+        clouds = mask = None
+        if self.context == "pointcloud":
+            clouds = torch.stack([self._clouds(i, ctx[b], seed, epoch) for b, i in enumerate(traj_index)])
+            mask = torch.ones(clouds.shape[:3], dtype=torch.bool)
+        target_pos = tgt = None
+        if target_steps is not None:
+            tgt = torch.as_tensor(list(target_steps), dtype=torch.long)
+            target_pos = pos[:, tgt]
+        return TaskBatch(
+            graph=batch_graphs([self.graph(i, a) for i, a in zip(traj_index, anchors, strict=True)]),
+            anchor_pos=anchor_pos,
+            anchor_steps=a_t,
+            context_steps=c_t,
+            context_times=(c_t - a_t.unsqueeze(1)).to(self.dtype) / self.num_steps,
+            context_pos=context_pos,
+            point_clouds=clouds,
+            point_mask=mask,
+            task_ids=ids,
+            num_tasks_total=self.num_tasks_in(id_space),
+            id_space=id_space,  # type: ignore[arg-type]
+            traj_index=ti,
+            target_pos=target_pos,
+            target_steps=tgt,
+            num_steps=self.num_steps,
+            faces=self.faces,
+            surface_nodes=self.surface_nodes,
+            family=self.task,
+        )
+
+    # ---- training tasks -------------------------------------------------------------------------------
+    def train_batches(
+        self,
+        epoch: int,
+        batch_cost: float = 60.0,
+        context_range: tuple[int, int] = (1, 29),
+        resample: bool = True,
+        seed: int = 0,
+    ) -> Iterator[TaskBatch]:
+        """One epoch over all auxiliary tasks in shuffled order (SPEC §2); deterministic in (seed, epoch).
+
+        Batches are in the ``"train"`` id space: ``task_ids`` index a table of ``num_train_tasks`` rows.
+        """
+        lo, hi = context_range
+        if not 1 <= lo <= hi:
+            raise ValueError(f"context_range: expected 1 <= lo <= hi, got {context_range}")
+        rng = np.random.default_rng(derive_seed(seed, STREAM_TRAIN_EPOCH, epoch))
+        order = rng.permutation(self.num_train_tasks)
+        pos = 0
+        while pos < len(order):
+            c = int(rng.integers(lo, hi + 1))
+            bs = batch_size_for(c, batch_cost)
+            ids = order[pos : pos + bs]
+            pos += bs
+            trajs, anchors = ids // self.num_anchors, ids % self.num_anchors
+            c_eff = int(min(c, (self.num_steps - anchors).min()))
+            ctx = np.stack(
+                [
+                    self._context_for(int(t), int(a), c_eff, rng if resample else None, seed)
+                    for t, a in zip(trajs, anchors, strict=True)
+                ]
+            )
+            yield self.make_batch(trajs, anchors, ctx, id_space="train", seed=seed, epoch=epoch)
+
+    def _context_for(self, traj: int, anchor: int, c: int, rng: np.random.Generator | None, seed: int) -> np.ndarray:
+        future = np.arange(anchor + 1, self.num_steps + 1)
+        if rng is None:  # fixed once per task: one permutation of the future, first C entries
+            rng_fixed = np.random.default_rng(derive_seed(seed, STREAM_FIXED_CONTEXT, traj, anchor))
+            return np.sort(rng_fixed.permutation(future)[:c])
+        return np.sort(rng.choice(future, size=c, replace=False))
+
+    # ---- test tasks -----------------------------------------------------------------------------------
+    def test_batches(self, context_size: int, batch_size: int = 16, seed: int = 0) -> Iterator[TaskBatch]:
+        """Anchor-0 tasks with ``context_size`` context frames and the full ground truth as targets.
+
+        Batches are in the ``"test"`` id space: ``task_ids`` are trajectory indices (``num_test_tasks`` rows).
+        """
+        if not 0 <= context_size <= self.num_steps:
+            raise ValueError(f"context_size: must lie in [0, {self.num_steps}], got {context_size}")
+        steps = list(range(self.num_steps + 1))
+        for start in range(0, len(self), batch_size):
+            idx = list(range(start, min(start + batch_size, len(self))))
+            ctx = np.stack(
+                [
+                    np.sort(
+                        np.random.default_rng(derive_seed(seed, STREAM_TEST_CONTEXT, i, context_size)).choice(
+                            np.arange(1, self.num_steps + 1), size=context_size, replace=False
+                        )
+                    )
+                    for i in idx
+                ]
+            )
+            yield self.make_batch(idx, [0] * len(idx), ctx, id_space="test", target_steps=steps, seed=seed)

@@ -1,0 +1,1 @@
+"""Pictures and meshio exports of trajectories, ground truth or predicted (SPEC §2)."""
