@@ -34,7 +34,7 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 1
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"  # 2: trajectory seeds from inference.rng.derive_seed
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
 
