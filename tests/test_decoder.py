@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from ltsgns_pyro.model import ModelConfig
 from ltsgns_pyro.nn import NodeDecoder, ProDMP, ProDMPParameters, TrajectoryHead
 
 F64 = torch.float64
@@ -13,7 +14,9 @@ S, B, N, D, H, Z = 3, 2, 5, 2, 16, 8
 
 def make_decoder(**kw) -> NodeDecoder:
     torch.manual_seed(0)
-    return NodeDecoder(**{"latent": H, "z_dim": Z, "hidden": 32, "out_dim": D, **kw}).double()
+    cfg = ModelConfig()  # tau_min / tau_range have one home: ModelConfig
+    args = {"latent": H, "z_dim": Z, "hidden": 32, "out_dim": D, "tau_min": cfg.tau_min, "tau_range": cfg.tau_range}
+    return NodeDecoder(**{**args, **kw}).double()
 
 
 def inputs(seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,8 +35,8 @@ class NodeDecoder(nn.Module):
 
     The MLP is ``Linear(H + d, hidden) -> LeakyReLU -> [Linear(hidden, hidden) -> LeakyReLU]*
     -> Linear(hidden, D (W + 1) + 1)`` with ``num_hidden_layers`` hidden layers (default 2) of width
-    ``hidden`` (``ModelConfig.decoder_hidden``). ``tau = tau_min + tau_range * sigmoid(o)``; the model passes
-    ``ModelConfig.tau_min`` / ``tau_range`` (0.3 + 3 sigmoid(o)).
+    ``hidden`` (``ModelConfig.decoder_hidden``). ``tau = tau_min + tau_range * sigmoid(o)`` with ``tau_min`` /
+    ``tau_range`` required (their one home is ``ModelConfig``: 0.3 + 3 sigmoid(o)).
     ``z_dim = 0`` gives a z-free decoder (MGN(MP)); then pass ``z=None``.
 
     ``forward(h, z, batch=None)``:
@@ -48,8 +48,7 @@ class NodeDecoder(nn.Module):
 
     def __init__(
         self, *, latent: int = 128, z_dim: int = 8, hidden: int = 128, out_dim: int, num_basis: int = 10,
-        num_hidden_layers: int = 2, split_first_layer: bool = True, tau_min: float = 0.3,
-        tau_range: float = 3.0,
+        num_hidden_layers: int = 2, split_first_layer: bool = True, tau_min: float, tau_range: float,
     ) -> None:
         super().__init__()
         if num_hidden_layers < 1:
