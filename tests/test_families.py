@@ -1,0 +1,79 @@
+"""One home per task family (issue 8 §3): the registry is what the other layers read; a new family is one entry."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from fakes import fake_plate
+from pyro import poutine
+
+from ltsgns_pyro.cli import build_parser
+from ltsgns_pyro.data.pointcloud import DEFAULT_POINTS
+from ltsgns_pyro.families import FAMILIES, GraphSettings, TaskFamily, family
+from ltsgns_pyro.graph import GraphSpec
+from ltsgns_pyro.model import LTSGNS, ModelConfig
+from ltsgns_pyro.scenes.trajectory import TASKS
+from ltsgns_pyro.tasks import TaskSet
+
+TINY = ModelConfig(latent=8, num_blocks=1, repeats=1, decoder_hidden=8, z_dim=2)
+
+
+def test_the_registry_is_what_the_layers_read():
+    assert set(FAMILIES) == set(TASKS) == {"plate", "tissue"}
+    for name, fam in FAMILIES.items():
+        spec = GraphSpec.for_task(name)
+        assert (spec.dim, spec.radius, spec.collider_edges) == (fam.dim, fam.graph.radius, fam.graph.collider_edges)
+        assert DEFAULT_POINTS[fam.dim] == fam.points_per_cloud
+        assert ModelConfig.for_family(name).sigma == fam.sigma
+    assert family("plate").kinematic_name == "collider_pos" and family("tissue").kinematic_name == "gripper_pos"
+    assert build_parser().parse_args(["generate", "tissue", "--out", "x"]).task == "tissue"
+    with pytest.raises(ValueError, match="unknown task family 'beam'; known families: plate, tissue"):
+        family("beam")
+    with pytest.raises(ValueError, match="the 'plate' family is 2D, got dim=3"):
+        GraphSpec.for_task("plate", 3)
+    with pytest.raises(ValueError, match=r"ModelConfig.for_family\('plate'\): unknown fields \['width'\]"):
+        ModelConfig.for_family("plate", width=3)
+    with pytest.raises(ValueError, match="TaskFamily.surface"):
+        replace(family("plate"), surface="edges")
+
+
+def sheet(seed: int) -> object:
+    """A plate-like trajectory of a made-up family "sheet": no kinematic object at all."""
+    tr = fake_plate(seed, steps=8)
+    return replace(tr, task="sheet", collider_pos=np.zeros((9, 0, 2)), collider_faces=np.zeros((0, 3), np.int64))
+
+
+def test_a_third_family_is_one_new_entry(monkeypatch):
+    entry = TaskFamily(
+        name="sheet",
+        dim=2,
+        generator=sheet,
+        default_splits=(4, 1, 1),
+        kinematic_name="none_pos",
+        stores_collider_faces=False,
+        graph=GraphSettings(has_collider=False),
+        points_per_cloud=30,
+        collider_occludes=False,
+        surface="all",
+        sigma=0.05,
+        model_preset={"z_dim": 2},
+    )
+    monkeypatch.setitem(FAMILIES, "sheet", entry)
+    ts = TaskSet([sheet(s) for s in range(2)], context="pointcloud", num_anchors=3)
+    assert ts.graphs.spec == GraphSpec(dim=2, has_collider=False, collider_edges=False, radius=0.3)
+    assert ts.num_points == 30 and torch.equal(ts.surface_nodes, torch.arange(16))
+    batch = next(ts.train_batches(0, batch_cost=3.0))
+    assert batch.family == "sheet" and batch.point_clouds.shape[2:] == (30, 2)
+    assert int(batch.graph.node_type.max()) == 0  # mesh nodes only
+    cfg = ModelConfig.for_family("sheet", latent=8, num_blocks=1, repeats=1, decoder_hidden=8)
+    assert (cfg.z_dim, cfg.sigma) == (2, 0.05)
+    torch.manual_seed(0)
+    model = LTSGNS(ts.graphs.spec, cfg)
+    tr = poutine.trace(model).get_trace(batch)
+    tr.compute_log_prob()
+    assert tr.nodes["z"]["value"].shape == (batch.num_tasks, 2)
+    assert torch.isfinite(tr.nodes["context"]["log_prob"]).all()
+    assert tr.nodes["z"]["scale"] == ts.num_train_tasks / batch.num_tasks
