@@ -40,6 +40,7 @@ def test_training_epoch_covers_every_task_once_with_valid_context():
         assert b.graph.num_graphs == b.num_tasks
         assert ((b.task_ids // ts.num_anchors) == b.traj_index).all()
         assert ((b.task_ids % ts.num_anchors) == b.anchor_steps).all()
+        assert b.id_space == "train" and b.num_tasks_total == ts.num_train_tasks == 4 * 30
         seen += b.task_ids.tolist()
     assert sorted(seen) == list(range(ts.num_train_tasks))
 
@@ -68,7 +69,9 @@ def test_test_tasks():
     for c in TEST_CONTEXT_SIZES:
         batches = list(ts.test_batches(c, batch_size=2))
         assert [b.num_tasks for b in batches] == [2, 2, 1]
+        assert torch.cat([b.task_ids for b in batches]).tolist() == list(range(5))  # "test" ids: the trajectory
         for b in batches:
+            assert b.id_space == "test" and b.num_tasks_total == ts.num_test_tasks == 5
             assert (b.anchor_steps == 0).all() and b.context_size == c
             assert b.target_pos.shape == (b.num_tasks, 31, 16, 2)
             assert (b.context_steps >= 1).all()
@@ -96,3 +99,15 @@ def test_bad_input_is_named():
         TaskSet([fake_plate(0, steps=10), other], AnchorGraphBuilder.for_task("plate", 2))
     with pytest.raises(ValueError, match="context"):
         taskset(context="video")
+
+
+def test_a_point_cloud_depends_only_on_its_keys_not_on_the_batch():
+    """Seeds are derived from (seed, stream, epoch, traj, frame): the same frame gives the same cloud in any batch."""
+    ts = taskset(n=3, steps=10, context="pointcloud", num_points=20)
+    a = ts.make_batch([1], [0], np.array([[4, 7]]), seed=5, epoch=2)
+    b = ts.make_batch([0, 1], [0, 2], np.array([[3, 7], [7, 9]]), seed=5, epoch=2, id_space="train")
+    torch.testing.assert_close(a.point_clouds[0, 1], b.point_clouds[1, 0])  # traj 1, frame 7
+    assert not torch.equal(a.point_clouds[0, 1], ts.make_batch([1], [0], np.array([[7]]), seed=5).point_clouds[0, 0])
+    assert b.task_ids.tolist() == [0 * 10 + 0, 1 * 10 + 2] and a.task_ids.tolist() == [1]
+    with pytest.raises(ValueError, match="test tasks are anchored at frame 0"):
+        ts.make_batch([1], [2], np.array([[4]]))
