@@ -124,7 +124,7 @@ class Graph:
 
 
 def _edge_features(rel: torch.Tensor, type_id: int, spec: GraphSpec, world: torch.Tensor | None) -> torch.Tensor:
-    onehot = torch.zeros(rel.shape[0], len(spec.edge_types), dtype=rel.dtype)
+    onehot = rel.new_zeros(rel.shape[0], len(spec.edge_types))
     onehot[:, type_id] = 1.0
     parts = [onehot, rel, rel.norm(dim=1, keepdim=True)]
     if spec.world_edges:
@@ -288,3 +288,133 @@ class AnchorGraphBuilder:
 
     def batch(self, graphs: Sequence[Graph]) -> Graph:
         return batch_graphs(graphs)
+
+
+# ---- torch-native batched builder (SPEC §3; for MGN rollouts on predicted positions) -----------------------
+
+
+def radius_pairs(
+    collider_now: torch.Tensor, mesh_now: torch.Tensor, radius: float, max_neighbors: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Kinematic -> mesh pairs closer than ``radius``, at most ``max_neighbors`` nearest per kinematic node.
+
+    Args:
+        collider_now: ``[B, M, D]`` kinematic positions; mesh_now: ``[B, N, D]`` mesh positions.
+    Returns:
+        ``(graph, collider, mesh)`` long ``[P]`` each, ordered by graph, kinematic node, then distance
+        rank (the order :func:`build_graph` uses within one graph). Torch ops only (``cdist`` + ``topk``).
+    """
+    b, m, _ = collider_now.shape
+    k = min(max_neighbors, mesh_now.shape[1])
+    dist, nearest = torch.cdist(collider_now, mesh_now).topk(k, dim=2, largest=False)  # [B, M, k]
+    keep = dist < radius
+    gi = torch.arange(b, device=keep.device).view(b, 1, 1).expand(b, m, k)[keep]
+    ci = torch.arange(m, device=keep.device).view(1, m, 1).expand(b, m, k)[keep]
+    return gi, ci, nearest[keep]
+
+
+class BatchGraphBuilder:
+    """Batched graphs of one mesh topology built with torch ops only (no NumPy round trip), SPEC §3.
+
+    Gives, per graph, exactly the nodes, edges and features of :func:`build_graph` (test:
+    ``tests/test_graph_torch.py``), but for ``B`` states at once and on any positions: the rest frame and
+    the mesh and collider edge index are fixed at construction, the world-space features and the
+    kinematic↔mesh radius edges are recomputed on every call from the current (e.g. predicted)
+    positions, on their device and in their dtype. Used by the MGN rollouts (``ltsgns_pyro.baselines``).
+    Edges are grouped by family over the whole batch (mesh, collider, to_mesh, from_mesh), so
+    :func:`unbatch_graphs` recovers every graph with :func:`build_graph`'s edge order.
+
+    Args:
+        spec: the task's :class:`GraphSpec`.
+        edges: ``[E, 2]`` undirected mesh edges (shared by every graph of the batch).
+        collider_faces: triangles over the collider nodes (collider–collider edges), or None.
+    """
+
+    def __init__(
+        self, spec: GraphSpec, edges: np.ndarray | torch.Tensor, collider_faces: np.ndarray | torch.Tensor | None = None
+    ) -> None:
+        self.spec = spec
+        e = torch.as_tensor(np.asarray(edges), dtype=torch.long)
+        if e.ndim != 2 or e.shape[1] != 2:
+            raise ValueError(f"BatchGraphBuilder: edges must be [E, 2], got {tuple(e.shape)}")
+        self.mesh_src = torch.cat([e[:, 0], e[:, 1]])
+        self.mesh_dst = torch.cat([e[:, 1], e[:, 0]])
+        self.num_mesh_hint = int(e.max()) + 1 if e.numel() else 0
+        cs = cd = torch.zeros(0, dtype=torch.long)
+        if spec.has_collider and spec.collider_edges and collider_faces is not None and len(collider_faces):
+            ce = torch.as_tensor(edges_from_cells(np.asarray(collider_faces)), dtype=torch.long)
+            cs, cd = torch.cat([ce[:, 0], ce[:, 1]]), torch.cat([ce[:, 1], ce[:, 0]])
+        self.coll_src, self.coll_dst = cs, cd
+
+    def __call__(
+        self,
+        mesh_rest: torch.Tensor,
+        mesh_now: torch.Tensor,
+        collider_now: torch.Tensor | None = None,
+        collider_vel: torch.Tensor | None = None,
+    ) -> Graph:
+        """Batched :class:`Graph` of ``B`` states: graph ``b`` holds nodes ``b·(N+M) .. (b+1)·(N+M) − 1``.
+
+        Args:
+            mesh_rest: ``[B, N, D]`` rest (frame-0) mesh positions (mesh-space features).
+            mesh_now: ``[B, N, D]`` current mesh positions (world-space features, radius edges).
+            collider_now, collider_vel: ``[B, M, D]`` kinematic positions and velocity feature.
+        """
+        spec = self.spec
+        if mesh_now.ndim != 3 or mesh_rest.shape != mesh_now.shape or mesh_now.shape[2] != spec.dim:
+            raise ValueError(
+                f"BatchGraphBuilder: mesh_rest {tuple(mesh_rest.shape)} and mesh_now {tuple(mesh_now.shape)} "
+                f"must both be [B, N, {spec.dim}]"
+            )
+        b, n, d = mesh_now.shape
+        if n < self.num_mesh_hint:
+            raise ValueError(f"BatchGraphBuilder: edges index {self.num_mesh_hint} mesh nodes, positions hold {n}")
+        dev, dt = mesh_now.device, mesh_now.dtype
+        m = 0
+        if spec.has_collider:
+            if collider_now is None or collider_vel is None:
+                raise ValueError("BatchGraphBuilder: the spec has a collider but no collider positions/velocity")
+            if collider_now.ndim != 3 or collider_now.shape[::2] != (b, d) or collider_vel.shape != collider_now.shape:
+                raise ValueError(
+                    f"BatchGraphBuilder: collider positions/velocity must be [{b}, M, {d}], "
+                    f"got {tuple(collider_now.shape)} / {tuple(collider_vel.shape)}"
+                )
+            m = collider_now.shape[1]
+        per = n + m
+        off = (torch.arange(b, device=dev) * per).unsqueeze(1)  # [B, 1]
+        src, dst = self.mesh_src.to(dev), self.mesh_dst.to(dev)
+        rest, now = mesh_rest.to(dt), mesh_now
+        index = [torch.stack([(src + off).reshape(-1), (dst + off).reshape(-1)])]
+        feats = [_edge_features(
+                (rest[:, dst] - rest[:, src]).reshape(-1, d), 0, spec, (now[:, dst] - now[:, src]).reshape(-1, d)
+            )]
+        node_type = torch.zeros(b, n, dtype=torch.long, device=dev)
+        vel = now.new_zeros(b, n, d)
+        if spec.has_collider:
+            c = collider_now.to(dt)
+            types = spec.edge_types
+            if self.coll_src.numel():
+                cs, cd = self.coll_src.to(dev), self.coll_dst.to(dev)
+                rel = (c[:, cd] - c[:, cs]).reshape(-1, d)
+                index.append(torch.stack([(cs + off + n).reshape(-1), (cd + off + n).reshape(-1)]))
+                feats.append(_edge_features(rel, types.index("collider"), spec, rel))
+            gi, ci, mi = radius_pairs(c, now, spec.radius, spec.max_neighbors)
+            rel = now[gi, mi] - c[gi, ci]
+            cg, mg = gi * per + n + ci, gi * per + mi
+            index += [torch.stack([cg, mg]), torch.stack([mg, cg])]
+            feats += [
+                _edge_features(rel, types.index("to_mesh"), spec, rel),
+                _edge_features(-rel, types.index("from_mesh"), spec, -rel),
+            ]
+            node_type = torch.cat([node_type, torch.ones(b, m, dtype=torch.long, device=dev)], 1)
+            vel = torch.cat([vel, collider_vel.to(dt)], 1)
+        onehot = torch.nn.functional.one_hot(node_type, len(spec.node_types)).to(dt)
+        node_features = torch.cat([onehot, vel], 2) if spec.has_collider else onehot
+        return Graph(
+            node_features=node_features.reshape(b * per, -1),
+            edge_index=torch.cat(index, 1),
+            edge_features=torch.cat(feats, 0),
+            node_type=node_type.reshape(-1),
+            node_ptr=torch.arange(b + 1, device=dev) * per,
+            num_mesh_nodes=torch.full((b,), n, dtype=torch.long, device=dev),
+        )

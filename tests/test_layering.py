@@ -16,7 +16,8 @@ ALLOWED = {
     "nn": set(),
     "likelihood": set(),
     "model": {"nn", "graph", "data", "scenes", "likelihood"},
-    "cli": {"model", "nn", "graph", "data", "scenes", "likelihood"},
+    "baselines": {"model", "nn", "graph", "data", "scenes", "likelihood"},
+    "cli": {"baselines", "model", "nn", "graph", "data", "scenes", "likelihood"},
 }
 
 

@@ -1,0 +1,70 @@
+"""Torch-native batched graph builder (SPEC §3): equals ``build_graph`` per graph, also on moved positions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from fakes import fake_plate
+
+from ltsgns_pyro.graph import BatchGraphBuilder, GraphSpec, build_graph, radius_pairs, unbatch_graphs
+
+
+def _states(trajs, frame, jitter=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    now = np.stack([t.mesh_pos[frame] for t in trajs]) + jitter * rng.normal(size=(len(trajs), *trajs[0].mesh_pos.shape[1:]))
+    rest = np.stack([t.mesh_pos[0] for t in trajs])
+    coll = np.stack([t.collider_pos[frame] for t in trajs])
+    vel = np.stack([t.collider_pos[frame + 1] - t.collider_pos[frame] for t in trajs])
+    return rest, now, coll, vel
+
+
+@pytest.mark.parametrize("world_edges", [False, True])
+@pytest.mark.parametrize("jitter", [0.0, 0.05])
+def test_batched_torch_builder_equals_build_graph(world_edges, jitter):
+    trajs = [fake_plate(s) for s in range(3)]
+    spec = GraphSpec(dim=2, radius=0.3, world_edges=world_edges)
+    rest, now, coll, vel = _states(trajs, 6, jitter)  # jitter: "predicted" positions off the recorded path
+    t = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
+    g = BatchGraphBuilder(spec, trajs[0].edges, trajs[0].collider_faces)(t(rest), t(now), t(coll), t(vel))
+    assert g.num_graphs == 3
+    parts = unbatch_graphs(g)
+    radius_edges = 0
+    for b, tr in enumerate(trajs):
+        ref = build_graph(spec, rest[b], now[b], tr.edges, coll[b], vel[b], tr.collider_faces, dtype=torch.float64)
+        torch.testing.assert_close(parts[b].edge_index, ref.edge_index, rtol=0, atol=0)
+        torch.testing.assert_close(parts[b].edge_features, ref.edge_features, rtol=0, atol=1e-12)
+        torch.testing.assert_close(parts[b].node_features, ref.node_features, rtol=0, atol=0)
+        torch.testing.assert_close(parts[b].node_type, ref.node_type)
+        radius_edges += int((ref.edge_features[:, 2] == 1).sum())
+    assert radius_edges > 0  # the state really has collider-mesh edges
+
+
+def test_radius_pairs_match_brute_force_and_cap():
+    gen = torch.Generator().manual_seed(0)
+    mesh, coll = torch.rand(2, 30, 3, generator=gen), torch.rand(2, 4, 3, generator=gen)
+    gi, ci, mi = radius_pairs(coll, mesh, radius=0.4, max_neighbors=100)
+    d = torch.cdist(coll, mesh)
+    want = {(b, c, j) for b, c, j in (d < 0.4).nonzero().tolist()}
+    assert set(zip(gi.tolist(), ci.tolist(), mi.tolist(), strict=True)) == want
+    gi, ci, mi = radius_pairs(coll, mesh, radius=10.0, max_neighbors=5)
+    assert gi.numel() == 2 * 4 * 5
+    # the kept ones are the 5 nearest of each kinematic node
+    for b in range(2):
+        for c in range(4):
+            sel = (gi == b) & (ci == c)
+            assert set(mi[sel].tolist()) == set(d[b, c].argsort()[:5].tolist())
+
+
+def test_builder_errors_name_the_problem():
+    tr = fake_plate(0)
+    spec = GraphSpec(dim=2)
+    builder = BatchGraphBuilder(spec, tr.edges, tr.collider_faces)
+    x = torch.as_tensor(tr.mesh_pos[:2])
+    c = torch.as_tensor(tr.collider_pos[:2])
+    with pytest.raises(ValueError, match="must both be"):
+        builder(x, x[:, :-1], c, c)
+    with pytest.raises(ValueError, match="no collider positions"):
+        builder(x, x)
+    with pytest.raises(ValueError, match="collider positions/velocity must be"):
+        builder(x, x, c[:1], c[:1])
