@@ -12,7 +12,8 @@ from ltsgns_pyro.graph import BatchGraphBuilder, GraphSpec, build_graph, radius_
 
 def _states(trajs, frame, jitter=0.0, seed=0):
     rng = np.random.default_rng(seed)
-    now = np.stack([t.mesh_pos[frame] for t in trajs]) + jitter * rng.normal(size=(len(trajs), *trajs[0].mesh_pos.shape[1:]))
+    now = np.stack([t.mesh_pos[frame] for t in trajs])
+    now = now + jitter * rng.normal(size=now.shape)
     rest = np.stack([t.mesh_pos[0] for t in trajs])
     coll = np.stack([t.collider_pos[frame] for t in trajs])
     vel = np.stack([t.collider_pos[frame + 1] - t.collider_pos[frame] for t in trajs])

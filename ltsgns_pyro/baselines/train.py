@@ -11,7 +11,8 @@ from ``numpy.random.default_rng([seed, k])`` only, so nothing but parameters, op
 counter needs saving. Checkpoints (``OUT/checkpoint.pt``, written to a temporary file and renamed) hold
 config, data fingerprint, mesh topology, parameters with normaliser buffers, Adam state, step, training
 wall time and the loss history; a run resumed from one continues bit-identically (same thread count).
-A resume with another config or data set is refused, naming the field; a non-finite loss stops the run
+A resume may extend the run (``num_steps``, ``max_wall_s``); one with any other config field or data set
+changed is refused, naming the field; a non-finite loss stops the run
 naming the step (the last checkpoint stays).
 """
 
@@ -95,6 +96,11 @@ def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
                 return d
         return None
     return None if a == b else f"{prefix[:-1]} (checkpoint {b!r}, now {a!r})"
+
+
+def _resumable(d: dict[str, Any]) -> dict[str, Any]:
+    """The config fields a resume must not change (the run length, ``num_steps`` and ``max_wall_s``, may)."""
+    return {k: v for k, v in d.items() if k not in ("num_steps", "max_wall_s")}
 
 
 def save_checkpoint(path: Path, result: TrainResult, optimizer: torch.optim.Optimizer, fingerprint: str) -> Path:
@@ -207,7 +213,7 @@ def train_baseline(
     ckpt = Path(out_dir) / CHECKPOINT_NAME if out_dir is not None else None
     if ckpt is not None and resume and ckpt.exists():
         blob = _read_checkpoint(ckpt)
-        diff = _first_difference(config.to_dict(), blob["config"])
+        diff = _first_difference(_resumable(config.to_dict()), _resumable(blob["config"]))
         if diff:
             raise ValueError(f"{ckpt}: checkpoint from another config: field {diff}")
         if blob["data_fingerprint"] != fingerprint:
