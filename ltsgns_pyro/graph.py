@@ -345,6 +345,15 @@ class BatchGraphBuilder:
             ce = torch.as_tensor(edges_from_cells(np.asarray(collider_faces)), dtype=torch.long)
             cs, cd = torch.cat([ce[:, 0], ce[:, 1]]), torch.cat([ce[:, 1], ce[:, 0]])
         self.coll_src, self.coll_dst = cs, cd
+        self._index_on: dict[torch.device, tuple[torch.Tensor, ...]] = {}
+
+    def _index(self, device: torch.device) -> tuple[torch.Tensor, ...]:
+        """The fixed edge index tensors on ``device`` (copied once per device, not once per step)."""
+        if device not in self._index_on:
+            self._index_on[device] = tuple(
+                t.to(device) for t in (self.mesh_src, self.mesh_dst, self.coll_src, self.coll_dst)
+            )
+        return self._index_on[device]
 
     def __call__(
         self,
@@ -382,7 +391,7 @@ class BatchGraphBuilder:
             m = collider_now.shape[1]
         per = n + m
         off = (torch.arange(b, device=dev) * per).unsqueeze(1)  # [B, 1]
-        src, dst = self.mesh_src.to(dev), self.mesh_dst.to(dev)
+        src, dst, cs, cd = self._index(dev)
         rest, now = mesh_rest.to(dt), mesh_now
         index = [torch.stack([(src + off).reshape(-1), (dst + off).reshape(-1)])]
         feats = [_edge_features(
@@ -393,8 +402,7 @@ class BatchGraphBuilder:
         if spec.has_collider:
             c = collider_now.to(dt)
             types = spec.edge_types
-            if self.coll_src.numel():
-                cs, cd = self.coll_src.to(dev), self.coll_dst.to(dev)
+            if cs.numel():
                 rel = (c[:, cd] - c[:, cs]).reshape(-1, d)
                 index.append(torch.stack([(cs + off + n).reshape(-1), (cd + off + n).reshape(-1)]))
                 feats.append(_edge_features(rel, types.index("collider"), spec, rel))

@@ -49,7 +49,10 @@ class MGNConfig:
 
     ``latent`` 128, ``num_blocks`` 5, ``repeats`` 1 (MGN row of the table), LeakyReLU, mean aggregation,
     input noise ``noise_std`` 0.01 (paper §5). ``use_material`` gives MGN(M). ``velocity_input`` adds the
-    mesh velocity ``x_t − x_{t−1}`` to the node features (Pfaff et al.'s input).
+    mesh velocity ``x_t − x_{t−1}`` to the node features (Pfaff et al.'s input). ``norm_epsilon`` is
+    1e-6 rather than MeshGraphNets' 1e-8: a feature that is constant in the data still shows float32
+    rounding noise of ~1e-8, which a 1e-8 floor would blow up to O(1) random inputs; the smallest
+    meaningful std we measured is 9e-5 (tissue gripper displacement per frame, normalised coordinates).
     """
 
     latent: int = 128
@@ -61,7 +64,7 @@ class MGNConfig:
     use_material: bool = False
     velocity_input: bool = True
     norm_max_updates: int = 1_000_000
-    norm_epsilon: float = 1e-8
+    norm_epsilon: float = 1e-6
 
     def __post_init__(self) -> None:
         for name in ("latent", "num_blocks", "repeats", "decoder_hidden", "decoder_layers"):
