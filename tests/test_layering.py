@@ -19,7 +19,8 @@ ALLOWED = {
     "graph": {"families", "scenes"},
     "tasks": {"graph", "data", "families", "scenes"},
     "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
-    "cli": {"model", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"},
+    "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
+    "cli": {"baselines", "model", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"},
 }
 
 
