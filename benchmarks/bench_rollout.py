@@ -29,10 +29,10 @@ import torch  # noqa: E402
 
 from ltsgns_pyro.baselines import MeshStepModel, MGNConfig, TrajectoryTensors, rollout  # noqa: E402
 from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
-from ltsgns_pyro.tasks import TaskSet  # noqa: E402
 from ltsgns_pyro.graph import AnchorGraphBuilder  # noqa: E402
 from ltsgns_pyro.model import LTSGNS, ModelConfig  # noqa: E402
 from ltsgns_pyro.scenes import GENERATORS, SimulationError  # noqa: E402
+from ltsgns_pyro.tasks import TaskSet  # noqa: E402
 
 
 def simulate(task: str, count: int) -> tuple[list, float]:

@@ -27,10 +27,10 @@ from ltsgns_pyro.baselines import (
     zero_latent,
 )
 from ltsgns_pyro.baselines.train import Topology, TrainResult
-from ltsgns_pyro.tasks import TaskSet
 from ltsgns_pyro.graph import AnchorGraphBuilder, GraphSpec, build_graph, unbatch_graphs
 from ltsgns_pyro.model import LTSGNS, ModelConfig
 from ltsgns_pyro.scenes.trajectory import Trajectory
+from ltsgns_pyro.tasks import TaskSet
 
 SMALL = MGNConfig(latent=16, num_blocks=2, decoder_hidden=16, decoder_layers=1)
 

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ltsgns_pyro.tasks import TaskBatch, TaskSet
 from ltsgns_pyro.model import LTSGNS
+from ltsgns_pyro.tasks import TaskBatch, TaskSet
 
 
 def zero_latent(model: LTSGNS, num_tasks: int) -> torch.Tensor:

@@ -18,10 +18,10 @@ from ltsgns_pyro.baselines.mgn_mp import predict_mgn_mp
 from ltsgns_pyro.baselines.rollout import rollout
 from ltsgns_pyro.baselines.states import TrajectoryTensors
 from ltsgns_pyro.baselines.train import TrainResult
-from ltsgns_pyro.tasks import TaskSet
 from ltsgns_pyro.graph import AnchorGraphBuilder
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.scenes.trajectory import Trajectory
+from ltsgns_pyro.tasks import TaskSet
 
 
 class BaselinePredictor:

@@ -35,10 +35,10 @@ from ltsgns_pyro.baselines.config import BaselineConfig
 from ltsgns_pyro.baselines.mesh_model import MeshStepModel
 from ltsgns_pyro.baselines.mgn_mp import future_batch, mgn_mp_loss
 from ltsgns_pyro.baselines.states import TrajectoryTensors
-from ltsgns_pyro.tasks import TaskSet
 from ltsgns_pyro.graph import AnchorGraphBuilder, GraphSpec
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.scenes.trajectory import Trajectory
+from ltsgns_pyro.tasks import TaskSet
 
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_FORMAT = "ltsgns-baseline-checkpoint"
