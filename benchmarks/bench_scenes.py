@@ -11,6 +11,7 @@ Usage: ``python benchmarks/bench_scenes.py [--quick]`` (``--quick`` finishes wit
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from dataclasses import replace
 
@@ -49,7 +50,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few seeds, finishes within ~60 s")
     args = ap.parse_args(argv)
-    n_plate, n_tissue, repeats = (6, 3, 2) if args.quick else (30, 10, 3)
+    n_plate, n_tissue, repeats = (6, 1, 2) if args.quick else (30, 10, 3)
+    print(f"load average at start (1/5/15 min): {os.getloadavg()} on {os.cpu_count()} cores")
     GENERATORS["plate"](0)  # warm-up (imports, caches)
     rows = []
     plate = time_generator("plate", range(1, 1 + n_plate))
@@ -64,6 +66,7 @@ def main(argv: list[str] | None = None) -> None:
         est = sizes[task] * t.mean() / 2 / 60
         print(f"{task:<8}{t.size:>4}{t.mean():>10.3f}{t.min():>10.3f}{t.max():>10.3f}{est:>17.1f} min")
     print(f"plate with contact {t_with:.4f} s, without {t_without:.4f} s (median of runs)")
+    print(f"load average at end (1/5/15 min): {os.getloadavg()}")
     print(f"plate_s_per_traj={plate.mean():.4f} tissue_s_per_traj={tissue.mean():.4f} contact_share={share:.4f}")
 
 

@@ -19,11 +19,23 @@ def _sizes(text: str) -> tuple[int, int, int]:
     return sizes  # type: ignore[return-value]
 
 
+def _positive_int(text: str) -> int:
+    """``--substeps``: an integer >= 1."""
+    try:
+        val = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--substeps: expected an integer >= 1, got {text!r}") from None
+    if val < 1:
+        raise argparse.ArgumentTypeError(f"--substeps: must be >= 1, got {val}")
+    return val
+
+
 def cmd_generate(args: argparse.Namespace) -> int:
     from ltsgns_pyro.data.generate import generate_dataset, parse_nu
 
     paths = generate_dataset(
-        args.task, args.out, sizes=args.sizes, seed=args.seed, nu=parse_nu(args.nu), workers=args.workers
+        args.task, args.out, sizes=args.sizes, seed=args.seed, nu=parse_nu(args.nu), workers=args.workers,
+        substeps=args.substeps,
     )
     for split, p in paths.items():
         print(f"{split}: {p}")
@@ -83,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="base seed (each trajectory's seed is derived and stored)")
     g.add_argument("--nu", default="discrete", help="'discrete' {-0.9, 0, 0.49}, 'uniform' U[-0.9, 0.49], or a value")
     g.add_argument("--workers", type=int, default=2, help="worker processes")
+    g.add_argument("--substeps", type=_positive_int, default=None,
+                   help="sub-steps per frame (default: the task's, chosen by a refinement study)")
     g.set_defaults(func=cmd_generate)
 
     s = sub.add_parser("show", help="draw a trajectory at a few frames to a PNG")

@@ -7,8 +7,8 @@ import pytest
 import scipy.sparse as sp
 
 from ltsgns_pyro.scenes import CorotationalP1, lame_parameters
-from ltsgns_pyro.scenes.integrator import Pattern
 from ltsgns_pyro.scenes.mesh import grid_triangles, tet_slab, trapezoid_plate
+from ltsgns_pyro.scenes.system import Pattern
 
 NU_3D = (-0.99, -0.9, 0.0, 0.49, 0.499)
 NU_PLANE = (-0.99, -0.9, 0.0, 0.3, 0.49, 0.9, 0.99)

@@ -22,10 +22,14 @@ from ltsgns_pyro.scenes import (
     simulate,
     tissue_youngs_modulus,
 )
-from ltsgns_pyro.scenes.mesh import edges_from_cells, grid_triangles
-from ltsgns_pyro.scenes.tissue import N_SIDE, SETTLE_ITERATIONS, TISSUE_STEPS
+from ltsgns_pyro.scenes.contact import segment_gaps
+from ltsgns_pyro.scenes.elements import element_model
+from ltsgns_pyro.scenes.mesh import boundary_segments, edges_from_cells, grid_triangles, tet_slab_p2
+from ltsgns_pyro.scenes.refinement import edge_penetration
+from ltsgns_pyro.scenes.tissue import MID_LAYER, N_LAYERS, N_SIDE, SETTLE_ITERATIONS, TISSUE_STEPS
 
-PENETRATION_TOL = 1e-9
+TISSUE_HALF = TISSUE_STEPS // 2  # the default suite simulates half tissue trajectories (1 cm gripper travel)
+PENETRATION_TOL = 1e-4  # stiff penalty (kappa = 1e3): residual penetration ~1e-6 of the 0.01 approach per sub-step
 
 
 @pytest.fixture(scope="module")
@@ -35,16 +39,18 @@ def plate():
 
 @pytest.fixture(scope="module")
 def tissue_run():
-    """Full tissue trajectory through the simulator, keeping the full tet state for Jacobian checks."""
+    """Half a tissue trajectory through the simulator, keeping the full tet state for Jacobian checks."""
     scene, params = build_tissue_scene(4)
     sim = Simulator(scene)
     sim.settle(SETTLE_ITERATIONS)
-    return scene, params, sim.run(TISSUE_STEPS)
+    return scene, params, sim.run(TISSUE_HALF)
 
 
 def disk_gaps(traj) -> np.ndarray:
-    c = traj.collider_pos[:, 0]
-    return np.linalg.norm(traj.mesh_pos - c[:, None], axis=2) - traj.params["collider_radius"]
+    """``[T+1, S]`` gaps of the plate's boundary segments (closest points) to the disk."""
+    segs = boundary_segments(traj.faces, 2)
+    return np.stack([segment_gaps(x, segs, c, traj.params["collider_radius"])[0]
+                     for x, c in zip(traj.mesh_pos, traj.collider_pos[:, 0], strict=True)])
 
 
 def test_registry_and_splits():
@@ -68,20 +74,24 @@ def test_plate_trajectory_shapes_and_validity(plate):
 
 def test_plate_disk_indents_without_penetrating(plate):
     gaps = disk_gaps(plate)
-    assert gaps.min() > -PENETRATION_TOL
+    assert gaps.min() > -PENETRATION_TOL and edge_penetration(plate) < 1e-3
     in_contact = gaps.min(axis=1) < 1e-6
     assert in_contact.sum() >= 20 and in_contact[-1]
     top = plate.mesh_pos[:, 72:81, 1]
     assert top[0].max() - top[-1].min() > 0.4  # a substantial dent
 
 
-def test_penalty_alone_keeps_penetration_small():
+def test_softer_penalty_penetrates_more():
+    """The penalty is scaled to the system: kappa sets the residual penetration (1/kappa of the approach)."""
     scene, params = build_plate_scene(0, 0.49)
-    scene.effects[-1] = EffectSpec("disk_contact", {**scene.effects[-1].params, "project": False})
-    res = simulate(scene, 50)
-    c = res.tracks["disk_contact"][:, 0]
-    gaps = np.linalg.norm(res.positions - c[:, None], axis=2) - params["collider_radius"]
-    assert -0.01 < gaps.min() < -1e-6  # penalty only: small but non-zero penetration
+    depth = []
+    segs = boundary_segments(scene.cells, 2)
+    for kappa in (10.0, 1e3):
+        scene.effects[-1] = EffectSpec("disk_contact", {**scene.effects[-1].params, "kappa": kappa})
+        res = simulate(scene, 40)
+        depth.append(-min(segment_gaps(x, segs, c, params["collider_radius"])[0].min()
+                          for x, c in zip(res.positions, res.tracks["disk_contact"][:, 0], strict=True)))
+    assert depth[0] > 20 * depth[1] > 0 and depth[1] < PENETRATION_TOL
 
 
 @pytest.mark.parametrize("seed", [0, 5])
@@ -119,28 +129,33 @@ def test_nu_modes_share_geometry():
 
 def test_tissue_trajectory_valid(tissue_run):
     scene, params, res = tissue_run
-    model = CorotationalP1.build(scene.nodes, scene.cells, 1.0, 0.0)
+    model = element_model(scene.nodes, scene.cells, 1.0, 0.0)
     J = np.stack([model.jacobians(x) for x in res.positions])
     assert J.min() > 0.05 and np.isfinite(res.positions).all()
-    assert res.positions.shape == (TISSUE_STEPS + 1, 2 * N_SIDE * N_SIDE, 3)
+    assert res.positions.shape == (TISSUE_HALF + 1, N_LAYERS * N_SIDE * N_SIDE, 3)
     # gravity sag at frame 0 (settled), base fixed, gripper follows its prescribed path
     assert res.positions[0, -N_SIDE:, 1].mean() < 0.1 - 1e-5
     base = scene.boundary["fixed"]
-    np.testing.assert_array_equal(res.positions[:, base], np.broadcast_to(scene.nodes[base], (101, 38, 3)))
+    np.testing.assert_array_equal(res.positions[:, base],
+                                  np.broadcast_to(scene.nodes[base], (TISSUE_HALF + 1, N_LAYERS * N_SIDE, 3)))
     g = scene.boundary["gripper"]
-    t = np.arange(TISSUE_STEPS + 1) * scene.dt
+    t = np.arange(TISSUE_HALF + 1) * scene.dt
     vel = np.array([params["velocity_x"], params["velocity_y"], 0.0])
     np.testing.assert_allclose(res.positions[:, g], scene.nodes[g] + t[:, None, None] * vel, atol=1e-12)
     moved = np.linalg.norm(res.positions[-1] - res.positions[0], axis=1)
-    assert moved.max() > 0.015  # large deformation (2 cm gripper travel)
+    assert moved.max() > 0.008  # large deformation (1 cm gripper travel)
 
 
-def test_tissue_generator_deterministic_and_shaped():
-    a = generate_tissue(4)
-    b = generate_tissue(4)
-    assert a.mesh_pos.shape == (101, 361, 3) and a.collider_pos.shape == (101, 1, 3)
+def test_tissue_generator_deterministic_and_shaped(tissue_run):
+    a = generate_tissue(4, num_steps=TISSUE_HALF)
+    _, params, res = tissue_run
+    assert a.mesh_pos.shape == (TISSUE_HALF + 1, 361, 3) and a.collider_pos.shape == (TISSUE_HALF + 1, 1, 3)
     assert a.faces.shape == (648, 3) and a.edges.shape == (1008, 2)
-    assert np.array_equal(a.mesh_pos, b.mesh_pos) and np.array_equal(a.collider_pos, b.collider_pos)
+    per = N_SIDE * N_SIDE
+    mid = res.positions[:, MID_LAYER * per:(MID_LAYER + 1) * per]  # the recorded mid-surface of a second run
+    assert np.array_equal(a.mesh_pos, mid) and np.array_equal(a.collider_pos[:, 0], mid[:, params["gripper_node"]])
+    scene, _ = build_tissue_scene(4)
+    np.testing.assert_array_equal(scene.nodes[MID_LAYER * per:(MID_LAYER + 1) * per, 2], 0.0)  # mid-surface
     assert a.youngs_modulus == tissue_youngs_modulus(a.poisson_ratio)
     model = CorotationalP1.build(a.mesh_pos[0][:, :2], a.faces, 1.0, 0.0)
     assert model.jacobians(a.mesh_pos[-1][:, :2]).min() > 0  # recorded surface not folded in-plane
@@ -164,7 +179,7 @@ def test_automatic_substeps_limit_collider_travel():
 
 def test_declared_effects_only(monkeypatch):
     calls = {"contact_init": 0, "contact": 0, "gravity": 0}
-    orig_init, orig_asm, orig_post = DiskContact.__init__, DiskContact.assemble, DiskContact.post_step
+    orig_init, orig_asm, orig_post = DiskContact.__init__, DiskContact.assemble, DiskContact.refine
     orig_grav = Gravity.assemble
 
     def count(key, fn):
@@ -175,7 +190,7 @@ def test_declared_effects_only(monkeypatch):
 
     monkeypatch.setattr(DiskContact, "__init__", count("contact_init", orig_init))
     monkeypatch.setattr(DiskContact, "assemble", count("contact", orig_asm))
-    monkeypatch.setattr(DiskContact, "post_step", count("contact", orig_post))
+    monkeypatch.setattr(DiskContact, "refine", count("contact", orig_post))
     monkeypatch.setattr(Gravity, "assemble", count("gravity", orig_grav))
 
     scene, _ = build_plate_scene(1)
@@ -188,14 +203,14 @@ def test_declared_effects_only(monkeypatch):
     sim = Simulator(scene)
     assert "disk_contact" in sim.effect_names and "gravity" not in sim.effect_names
     sim.run(3)
-    assert calls["contact_init"] == 1 and calls["contact"] == 2 * 3 * sim.substeps
+    assert calls["contact_init"] == 1 and calls["contact"] == 2 * 3 * sim.substeps  # no contact: one solve
     assert calls["gravity"] == 0
 
     tscene, _ = build_tissue_scene(0)
     tsim = Simulator(tscene)
     assert "gravity" in tsim.effect_names and "disk_contact" not in tsim.effect_names
     tsim.run(1)
-    assert calls["gravity"] == tsim.substeps and calls["contact_init"] == 1
+    assert calls["gravity"] == tsim.substeps and calls["contact_init"] == 1 and calls["contact"] == 6 * sim.substeps
 
 
 def test_unknown_effect_name_is_rejected():
@@ -253,15 +268,20 @@ def test_inversion_raises_simulation_error_naming_seed_and_frame():
 
 
 def test_user_scene_with_sphere_contact_3d():
-    scene, _ = build_tissue_scene(2, 0.0)
-    scene.effects = [e for e in scene.effects if e.name != "kinematic_nodes"]
-    scene.effects.append(EffectSpec("sphere_contact", {"radius": 0.02, "center": (0.0, 0.05, 0.0245),
-                                                       "velocity": (0.0, 0.0, -0.2)}))
+    nodes, cells = tet_slab_p2(3, 3, 1, 0.06, 0.06, 0.006)
+    scene = Scene(nodes, cells, 3e4, 0.3, density=1000.0, boundary={"base": np.flatnonzero(nodes[:, 1] < 1e-12)},
+                  effects=[EffectSpec("elasticity"), EffectSpec("lumped_mass"), EffectSpec("rayleigh_damping"),
+                           EffectSpec("fixed_nodes", {"nodes": "base"}),
+                           EffectSpec("sphere_contact", {"radius": 0.01, "center": (0.0, 0.045, 0.0135),
+                                                         "velocity": (0.0, 0.0, -0.1)})],
+                  dt=0.01, name="poke")
     res = simulate(scene, 10)
-    c = res.tracks["sphere_contact"][:, 0]
-    gaps = np.linalg.norm(res.positions - c[:, None], axis=2) - 0.02
-    assert gaps.min() > -PENETRATION_TOL and gaps[-1].min() < 1e-6
-    assert res.positions[-1, :, 2].min() < -0.01  # pushed out of plane
+    segs = boundary_segments(cells, 3)
+    assert np.isin(np.unique(segs), cells[:, 4:]).any()  # P2: boundary edges split at their mid-edge nodes
+    centres = res.tracks["sphere_contact"][:, 0]
+    gaps = np.stack([segment_gaps(x, segs, c, 0.01)[0] for x, c in zip(res.positions, centres, strict=True)])
+    assert gaps.min() > -PENETRATION_TOL * 0.01 and gaps[-1].min() < 1e-6
+    assert res.positions[-1, :, 2].min() < -0.003  # pushed out of plane
 
 
 def test_mesh_helpers_counts():

@@ -35,14 +35,14 @@ def trajectory_seed(base_seed: int, split: str, index: int, attempt: int = 0) ->
     return int(np.random.SeedSequence(key).generate_state(1, dtype=np.uint32)[0])
 
 
-def _generate_one(job: tuple[str, int, str, int, str | float]) -> tuple[Trajectory, list[tuple[int, str]]]:
+def _generate_one(job: tuple[str, int, str, int, str | float, int | None]) -> tuple[Trajectory, list[tuple[int, str]]]:
     """One trajectory; a draw the simulator rejects (SimulationError) is replaced by the next derived seed."""
-    task, base_seed, split, index, nu = job
+    task, base_seed, split, index, nu, substeps = job
     rejected = []
     for attempt in range(MAX_ATTEMPTS):
         seed = trajectory_seed(base_seed, split, index, attempt)
         try:
-            return GENERATORS[task](seed, nu=nu), rejected
+            return GENERATORS[task](seed, nu=nu, substeps=substeps), rejected
         except SimulationError as e:
             rejected.append((seed, str(e)))
     raise SimulationError(
@@ -68,6 +68,7 @@ def generate_dataset(
     nu: str | float = "discrete",
     workers: int = 2,
     progress: bool = True,
+    substeps: int | None = None,
 ) -> dict[str, Path]:
     """Generate ``out_dir/{task}_{train,val,test}.h5``; returns the written paths by split.
 
@@ -76,6 +77,8 @@ def generate_dataset(
     A draw that the simulator rejects (an element inverts: ``SimulationError``) is never stored; it is
     replaced by the next derived seed (``trajectory_seed(..., attempt)``), the stored seed regenerates the
     stored trajectory, and the rejected seeds are listed in the file's ``rejected_seeds`` attribute.
+    ``substeps`` overrides the task's sub-steps per frame (default: chosen by accuracy, SPEC §1); every
+    trajectory records its sub-step count in its ``substeps`` attribute.
     """
     if task not in GENERATORS:
         raise ValueError(f"task: unknown task {task!r}, expected one of {sorted(GENERATORS)}")
@@ -84,7 +87,10 @@ def generate_dataset(
         raise ValueError(f"sizes: expected three non-negative integers TRAIN,VAL,TEST, got {sizes}")
     if workers < 1:
         raise ValueError(f"workers: must be at least 1, got {workers}")
-    jobs = [(split, (task, seed, split, i, nu)) for split, n in zip(SPLITS, sizes, strict=True) for i in range(int(n))]
+    if substeps is not None and (isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1):
+        raise ValueError(f"substeps: must be an integer >= 1 (or None for the task default), got {substeps!r}")
+    jobs = [(split, (task, seed, split, i, nu, substeps))
+            for split, n in zip(SPLITS, sizes, strict=True) for i in range(int(n))]
     bar = tqdm(total=len(jobs), desc=f"generate {task}", unit="traj", disable=not progress)
     results: list[Trajectory] = []
     rejected: dict[str, list[int]] = {s: [] for s in SPLITS}

@@ -33,7 +33,7 @@ from ltsgns_pyro.scenes.trajectory import TASKS, Trajectory
 
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 1
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 _KINEMATIC_NAME = {"plate": "collider_pos", "tissue": "gripper_pos"}
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 

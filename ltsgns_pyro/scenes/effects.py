@@ -7,7 +7,8 @@ an effect overrides:
   ``(M + h D + h² K) Δv = h (f − D v − h K v)`` (matrix data ``A`` on the shared sparsity pattern,
   right-hand side ``rhs``), evaluated at the start of the sub-step for the end time ``t1``;
 * ``constrained_nodes()`` / ``target(t)``: prescribed positions (fixed or kinematic nodes);
-* ``post_step(x, v, t1)``: corrections after the solve (contact projection);
+* ``begin_step(x, v, h, t1)`` / ``refine(x1, v1, t1, h) -> bool``: effects that are re-linearised
+  within a sub-step (contact): the step is re-solved while any ``refine`` returns True;
 * ``max_speed()``: the speed of a kinematic object, for automatic sub-stepping;
 * ``track(t)``: positions of a kinematic object to record (collider mesh, gripper).
 """
@@ -18,11 +19,12 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from .elasticity import CorotationalP1
+from .elasticity import _polar_3d
+from .elements import element_model
 
 if TYPE_CHECKING:
-    from .integrator import SystemContext
     from .scene import Scene
+    from .system import SystemContext
 
 
 class Effect:
@@ -44,7 +46,10 @@ class Effect:
     def target(self, t: float) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
 
-    def post_step(self, x: np.ndarray, v: np.ndarray, t1: float) -> None:  # pragma: no cover - interface
+    def begin_step(self, x: np.ndarray, v: np.ndarray, h: float, t1: float) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+    def refine(self, x1: np.ndarray, v1: np.ndarray, t1: float, h: float) -> bool:  # pragma: no cover
         raise NotImplementedError
 
     def max_speed(self) -> float:  # pragma: no cover - interface
@@ -60,13 +65,14 @@ def overrides(effect: Effect, hook: str) -> bool:
 
 
 class Elasticity(Effect):
-    """Corotational linear P1 elasticity (plane-stress triangles or tetrahedra), see ``elasticity.py``."""
+    """Corotational elasticity: P1 (plane-stress triangles, tetrahedra; ``elasticity.py``) or P2 tetrahedra
+    with mean-dilatation volumetric term (``quadratic.py``), chosen by the cell width."""
 
     name = "elasticity"
 
     def __init__(self, scene: Scene, ctx: SystemContext) -> None:
         super().__init__(scene, ctx)
-        self.model = CorotationalP1.build(scene.nodes, scene.cells, scene.youngs_modulus, scene.poisson_ratio)
+        self.model = element_model(scene.nodes, scene.cells, scene.youngs_modulus, scene.poisson_ratio)
         ctx.has_elasticity = True
 
     def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
@@ -74,22 +80,26 @@ class Elasticity(Effect):
         kdata = ctx.pattern.assemble(self.model.stiffness_blocks(R))
         kv = ctx.pattern.matvec(kdata, v)
         ctx.k_elastic, ctx.k_elastic_v = kdata, kv
+        if ctx.dim == 3:  # per-node rotations for the corotated preconditioner (solver.py)
+            acc = np.zeros((ctx.num_nodes, 9))
+            np.add.at(acc, self.model.cells.ravel(), np.repeat(R.reshape(-1, 9), self.model.cells.shape[1], axis=0))
+            ctx.node_rotations = _polar_3d(acc.reshape(-1, 3, 3))
         A += (h * h) * kdata
         rhs += h * ctx.pattern.scatter(fe) - (h * h) * kv
 
 
 class LumpedMass(Effect):
-    """Row-sum lumped P1 mass: each element gives ``ρ V / (d+1)`` to each of its nodes."""
+    """Lumped mass: P1 row-sum (``ρ V / (d+1)`` per node), P2 HRZ (corners 1/36, mid-edge nodes 4/27)."""
 
     name = "lumped_mass"
 
     def __init__(self, scene: Scene, ctx: SystemContext) -> None:
         super().__init__(scene, ctx)
-        ref = CorotationalP1.build(scene.nodes, scene.cells, 1.0, 0.0)
-        if not scene.density > 0:
-            raise ValueError(f"LumpedMass: density must be positive, got {scene.density}")
-        share = np.repeat(scene.density * ref.volume / (ctx.dim + 1), ctx.dim + 1)
-        m = np.bincount(ref.cells.ravel(), weights=share, minlength=ctx.num_nodes)
+        ref = element_model(scene.nodes, scene.cells, 1.0, 0.0)
+        if not (np.isfinite(scene.density) and scene.density > 0):
+            raise ValueError(f"LumpedMass: density must be positive and finite, got {scene.density}")
+        share = scene.density * ref.volume[:, None] * ref.lumped_mass_shares()
+        m = np.bincount(ref.cells.ravel(), weights=share.ravel(), minlength=ctx.num_nodes)
         ctx.mass = np.repeat(m, ctx.dim)
 
     def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
@@ -104,8 +114,9 @@ class RayleighDamping(Effect):
 
     def __init__(self, scene: Scene, ctx: SystemContext, alpha: float = 0.1, beta: float = 0.1) -> None:
         super().__init__(scene, ctx)
-        if alpha < 0 or beta < 0:
-            raise ValueError(f"RayleighDamping: alpha and beta must be >= 0, got {alpha}, {beta}")
+        for field_name, val in (("alpha", alpha), ("beta", beta)):
+            if not (np.isfinite(val) and val >= 0):
+                raise ValueError(f"RayleighDamping: {field_name} must be finite and >= 0, got {val}")
         self.alpha, self.beta = float(alpha), float(beta)
 
     def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
@@ -131,6 +142,8 @@ class Gravity(Effect):
             gvec[1] = -9.81
         if gvec.shape != (ctx.dim,):
             raise ValueError(f"Gravity: g must have {ctx.dim} components, got {gvec.shape}")
+        if not np.isfinite(gvec).all():
+            raise ValueError(f"Gravity: g must be finite, got {gvec.tolist()}")
         self.force = ctx.mass * np.tile(gvec, ctx.num_nodes)
 
     def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
@@ -165,8 +178,8 @@ class KinematicNodes(Effect):
         self.nodes = scene.node_set(nodes)
         self.rest = np.asarray(scene.nodes, dtype=np.float64)[self.nodes]
         self.velocity = np.zeros(ctx.dim) if velocity is None else np.asarray(velocity, dtype=np.float64)
-        if self.velocity.shape != (ctx.dim,):
-            raise ValueError(f"KinematicNodes: velocity must have {ctx.dim} components")
+        if self.velocity.shape != (ctx.dim,) or not np.isfinite(self.velocity).all():
+            raise ValueError(f"KinematicNodes: velocity must have {ctx.dim} finite components, got {self.velocity}")
         self.start = float(start)
 
     def constrained_nodes(self) -> np.ndarray:

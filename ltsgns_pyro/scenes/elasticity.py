@@ -50,6 +50,13 @@ def _det(m: np.ndarray) -> np.ndarray:
     )
 
 
+def scatter_nodes(cells: np.ndarray, fe: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Sum element nodal vectors ``fe [Ne, a, d]`` into a ``shape = [N, d]`` array."""
+    out = np.zeros(shape)
+    np.add.at(out, cells, fe)
+    return out
+
+
 def orient_and_check(nodes: np.ndarray, cells: np.ndarray, rel_tol: float = 1e-10) -> np.ndarray:
     """Return ``cells`` with positive orientation; raise ``ValueError`` for degenerate elements.
 
@@ -140,6 +147,10 @@ class CorotationalP1:
             return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
         return _polar_3d(F)
 
+    def lumped_mass_shares(self) -> np.ndarray:
+        """``[Ne, d+1]`` fraction of each element's mass given to each node (row-sum lumping: ``1/(d+1)``)."""
+        return np.full(self.cells.shape, 1.0 / self.cells.shape[1])
+
     def energy(self, x: np.ndarray) -> float:
         """Total elastic energy (E1)."""
         F = self.deformation_gradient(x)
@@ -163,10 +174,7 @@ class CorotationalP1:
 
     def nodal_forces(self, x: np.ndarray) -> np.ndarray:
         """Assembled internal forces ``[N, d] = −∂E/∂x``."""
-        fe, _ = self.forces_and_rotations(x)
-        out = np.zeros_like(x)
-        np.add.at(out, self.cells, fe)
-        return out
+        return scatter_nodes(self.cells, self.forces_and_rotations(x)[0], x.shape)
 
     def stiffness_blocks(self, R: np.ndarray | None = None) -> np.ndarray:
         """Element stiffness ``[Ne, (d+1)d, (d+1)d]`` in ``(node, dim)`` order: ``R K₀ Rᵀ`` (E3).

@@ -5,11 +5,16 @@ One sub-step of length ``h`` solves, on the free DOFs only,
     (M + h D + h² K) Δv = h (f(x) − D v − h K v),   v ← v + Δv,   x ← x + h v        (I1)
 
 (one Newton step of implicit Euler, as SOFA's ``EulerImplicitSolver``). Prescribed DOFs get
-``Δv = (x_target(t₁) − x)/h − v`` and move to the right-hand side. The sparsity pattern, the CSR index
-map of every element-matrix entry and the free/prescribed sub-matrix maps are built once; each
-sub-step only fills data arrays (``np.bincount``) and factorises the free block with SuperLU.
-Sub-steps are chosen so that every kinematic object moves less than 1/4 of the shortest edge per
-sub-step. Every sub-step checks that all element Jacobians are positive and all positions finite.
+``Δv = (x_target(t₁) − x)/h − v`` and move to the right-hand side. Contact effects (those with a
+``refine`` hook) are re-linearised and the step re-solved until their active set is stable (see
+``contact.py``); all other effects are linearised once per sub-step. The sparsity pattern, the CSR index
+map of every element-matrix entry and the free/prescribed sub-matrix maps are built once; each sub-step
+only fills data arrays (``np.bincount``) and solves the free block with :class:`StepSolver` (CG
+preconditioned with a reused SuperLU factorisation). Sub-steps: ``scene.substeps`` if given, else the
+larger of ``scene.min_substeps`` (each task's value is chosen by a refinement study, see
+``benchmarks/bench_convergence.py``) and the count that moves every kinematic object less than 1/4 of
+the shortest edge per sub-step. Every sub-step checks that all element Jacobians are positive and all
+positions finite.
 """
 
 from __future__ import annotations
@@ -17,70 +22,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import splu
 
 from .effects import Effect, overrides
-from .elasticity import CorotationalP1
+from .elements import element_model
 from .mesh import min_edge_length
 from .registry import effect_class
 from .scene import Scene, SimulationError
+from .solver import StepSolver
+from .system import Pattern, SystemContext
 
-
-class Pattern:
-    """Fixed CSR pattern of the element stiffness blocks plus all nodal diagonal blocks."""
-
-    def __init__(self, cells: np.ndarray, num_nodes: int, dim: int) -> None:
-        ndof = num_nodes * dim
-        ne, a = cells.shape
-        dofs = (cells[:, :, None] * dim + np.arange(dim)).reshape(ne, a * dim)
-        lin = (dofs[:, :, None] * ndof + dofs[:, None, :]).ravel()
-        nd = np.arange(num_nodes)[:, None, None] * dim
-        diag = ((nd + np.arange(dim)[:, None]) * ndof + nd + np.arange(dim)[None, :]).ravel()
-        uniq, inv = np.unique(np.concatenate([lin, diag]), return_inverse=True)
-        self.ndof, self.nnz = ndof, uniq.size
-        self.map = inv[: lin.size]
-        self.block_index = inv[lin.size:].reshape(num_nodes, dim, dim)
-        self.dof_diag = self.block_index[:, np.arange(dim), np.arange(dim)].ravel()
-        rows = uniq // ndof
-        self.indices = (uniq % ndof).astype(np.int32)
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=ndof))]).astype(np.int32)
-        self.elem_dofs = dofs.ravel()
-
-    def assemble(self, blocks: np.ndarray) -> np.ndarray:
-        """CSR data of ``Σ_e`` element matrices ``[Ne, a d, a d]``."""
-        return np.bincount(self.map, weights=blocks.ravel(), minlength=self.nnz)
-
-    def scatter(self, fe: np.ndarray) -> np.ndarray:
-        """Assemble element vectors ``[Ne, a, d]`` into a global DOF vector."""
-        return np.bincount(self.elem_dofs, weights=fe.ravel(), minlength=self.ndof)
-
-    def matrix(self, data: np.ndarray) -> sp.csr_matrix:
-        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.ndof, self.ndof))
-
-    def matvec(self, data: np.ndarray, v: np.ndarray) -> np.ndarray:
-        return self.matrix(data) @ v
-
-    def submatrix_map(self, rows: np.ndarray, cols: np.ndarray, fmt: str) -> tuple[np.ndarray, sp.spmatrix]:
-        """Index map of the ``rows × cols`` block: ``(idx, template)`` with ``template.data = data[idx]``."""
-        full = self.matrix(np.arange(1, self.nnz + 1, dtype=np.float64))
-        sub = full[rows][:, cols].asformat(fmt)
-        idx = np.rint(sub.data).astype(np.int64) - 1
-        return idx, sub
-
-
-@dataclass
-class SystemContext:
-    """Shared, per-scene quantities effects read and write (mass, this sub-step's stiffness)."""
-
-    dim: int
-    num_nodes: int
-    pattern: Pattern
-    min_edge: float
-    mass: np.ndarray | None = None
-    has_elasticity: bool = False
-    k_elastic: np.ndarray | None = None
-    k_elastic_v: np.ndarray | None = None
+MAX_CONTACT_ITERATIONS = 30
 
 
 @dataclass
@@ -102,7 +53,7 @@ class Simulator:
             raise ValueError(f"{scene.where()}: nodes must be [N, 2] or [N, 3], got {nodes.shape}")
         self.scene = scene
         self.dim, self.num_nodes = nodes.shape[1], nodes.shape[0]
-        self.geometry = CorotationalP1.build(nodes, scene.cells, 1.0, 0.0)  # validates mesh, for J checks
+        self.geometry = element_model(nodes, scene.cells, 1.0, 0.0)  # validates mesh, for J checks
         pattern = Pattern(self.geometry.cells, self.num_nodes, self.dim)
         self.ctx = SystemContext(self.dim, self.num_nodes, pattern, min_edge_length(nodes, self.geometry.cells))
         built: list[Effect] = []
@@ -113,9 +64,9 @@ class Simulator:
             except TypeError as err:
                 raise ValueError(f"effect {spec.name!r}: bad parameters {sorted(spec.params)}: {err}") from err
         self.effects = sorted(built, key=lambda e: e.order)
-        self._assemblers = [e for e in self.effects if overrides(e, "assemble")]
+        self._iterative = [e for e in self.effects if overrides(e, "refine")]
+        self._assemblers = [e for e in self.effects if overrides(e, "assemble") and e not in self._iterative]
         self._constraints = [e for e in self.effects if overrides(e, "constrained_nodes")]
-        self._post = [e for e in self.effects if overrides(e, "post_step")]
         self._tracked = [e for e in self.effects if overrides(e, "track")]
         if not any(overrides(e, "assemble") for e in self.effects):
             raise ValueError(f"{scene.where()}: declares no force effect, nothing to simulate")
@@ -138,7 +89,9 @@ class Simulator:
         speeds = [e.max_speed() for e in self.effects if overrides(e, "max_speed")]
         travel = max(speeds, default=0.0) * scene.dt
         auto = int(np.floor(travel / (0.25 * self.ctx.min_edge))) + 1
-        self.substeps = int(scene.substeps) if scene.substeps else max(auto, int(scene.min_substeps))
+        self.substeps = int(scene.substeps) if scene.substeps is not None else max(auto, int(scene.min_substeps))
+        self.solver = StepSolver()
+        self.contact_iterations = 0
         self.x = nodes.ravel().copy()
         self.v = np.zeros_like(self.x)
         self.t = 0.0
@@ -155,26 +108,42 @@ class Simulator:
         x, v = self.x, self.v
         A = np.zeros(self.ctx.pattern.nnz)
         rhs = np.zeros_like(x)
-        self.ctx.k_elastic = self.ctx.k_elastic_v = None
+        self.ctx.k_elastic = self.ctx.k_elastic_v = self.ctx.node_rotations = None
         for e in self._assemblers:
             e.assemble(self.ctx, x, v, t1, h, A, rhs)
         dv = np.zeros_like(x)
         for e, dofs in zip(self._constraints, self._cdofs, strict=True):
             dv[dofs] = (e.target(t1).ravel() - x[dofs]) / h - v[dofs]
+        if not self._iterative:
+            dv[self.free] = self._solve(A, rhs, dv, h, reuse=True)
+        else:
+            for e in self._iterative:
+                e.begin_step(x, v, h, t1)
+            for _ in range(MAX_CONTACT_ITERATIONS):
+                Ai, rhsi = A.copy(), rhs.copy()
+                for e in self._iterative:
+                    e.assemble(self.ctx, x, v, t1, h, Ai, rhsi)
+                dv[self.free] = self._solve(Ai, rhsi, dv, h, reuse=True)
+                self.contact_iterations += 1
+                v1 = v + dv
+                if not any([e.refine(x + h * v1, v1, t1, h) for e in self._iterative]):
+                    break
+        v += dv
+        x += h * v
+        self.t = t1
+        self.check(frame)
+
+    def _solve(self, A: np.ndarray, rhs: np.ndarray, dv: np.ndarray, h: float, reuse: bool) -> np.ndarray:
+        """``Δv`` on the free DOFs: ``A_ff Δv_f = rhs_f − A_fk Δv_k``."""
         b = rhs[self.free]
         if self.kdofs.size:
             self._fk.data = A[self._fk_idx]
             b = b - self._fk @ dv[self.kdofs]
         self._ff.data = A[self._ff_idx]
-        dv[self.free] = splu(
-            self._ff, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
-        ).solve(b)
-        v += dv
-        x += h * v
-        for e in self._post:
-            e.post_step(x, v, t1)
-        self.t = t1
-        self.check(frame)
+        rot = None
+        if self.ctx.node_rotations is not None and reuse:
+            rot = self.ctx.node_rotations[self.free[:: self.dim] // self.dim]
+        return self.solver.solve(self._ff, b, key=h, reuse=reuse, rot=rot)
 
     def check(self, frame: int) -> float:
         """Raise :class:`SimulationError` naming seed, frame and element if any J ≤ 0 or any NaN."""
@@ -201,6 +170,8 @@ class Simulator:
     def run(self, num_steps: int) -> SimulationResult:
         """Record ``num_steps`` frames after the current state."""
         n, s = self.substeps, self.scene.dt / self.substeps
+        if n < 1:
+            raise ValueError(f"{self.scene.where()}: substeps must be >= 1, got {n}")
         pos = np.empty((num_steps + 1, self.num_nodes, self.dim))
         tracks = {e.name: [e.track(self.t)] for e in self._tracked}
         pos[0] = self.positions()

@@ -113,3 +113,67 @@ def tet_slab(nx: int, ny: int, width: float, height: float, thickness: float) ->
     neg = np.linalg.det(d) < 0
     tets[neg] = tets[neg][:, [0, 2, 1, 3]]
     return x, tets
+
+
+def tet_slab_p2(cx: int, cy: int, cz: int, width: float, height: float,
+                thickness: float) -> tuple[np.ndarray, np.ndarray]:
+    """A structured slab of ``cx × cy × cz`` hexahedral cells, Kuhn-split into 10-node (P2) tetrahedra.
+
+    The mid-edge nodes of the Kuhn tets (cube edges, the monotone face diagonals and the main diagonal)
+    are exactly the points of the twice-finer grid, so the nodes are the ``(2cx+1) × (2cy+1) × (2cz+1)``
+    grid, ``id = (k*ny + j)*nx + i`` with ``nx = 2cx+1`` etc., at ``x = (i/(nx-1) − ½)·width``,
+    ``y = j/(ny-1)·height``, ``z = (k/(nz-1) − ½)·thickness``. Returns ``(nodes [nx ny nz, 3],
+    tets [6 cx cy cz, 10])``, corners positively oriented, edge order 01, 02, 03, 12, 13, 23.
+    """
+    nx, ny, nz = 2 * cx + 1, 2 * cy + 1, 2 * cz + 1
+    i, j, k = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
+    fid = lambda a, b, c: (c * ny + b) * nx + a  # noqa: E731
+    x = np.zeros((nx * ny * nz, 3))
+    ids = fid(i, j, k).ravel()
+    x[ids, 0] = (i.ravel() / (nx - 1) - 0.5) * width
+    x[ids, 1] = j.ravel() / (ny - 1) * height
+    x[ids, 2] = (k.ravel() / (nz - 1) - 0.5) * thickness
+    ci, cj, ck = (a.ravel() for a in np.meshgrid(np.arange(cx), np.arange(cy), np.arange(cz), indexing="ij"))
+    tets = []
+    for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+        corner = np.zeros((ci.size, 3), dtype=np.int64)
+        pts = [corner.copy()]
+        for axis in perm:
+            corner[:, axis] += 1
+            pts.append(corner.copy())
+        base = np.stack([ci, cj, ck], 1)
+        c = [2 * (base + p) for p in pts]  # fine-grid coordinates of the 4 corners
+        d = np.stack([c[1] - c[0], c[2] - c[0], c[3] - c[0]], 2).astype(np.float64)
+        if np.linalg.det(d[:1])[0] < 0:  # same orientation for every cell of this permutation
+            c[1], c[2] = c[2], c[1]
+        edges = [(c[a] + c[b]) // 2 for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))]
+        tets.append(np.stack([fid(p[:, 0], p[:, 1], p[:, 2]) for p in c + edges], 1))
+    return x, np.concatenate(tets).astype(np.int64)
+
+
+def boundary_segments(cells: np.ndarray, dim: int) -> np.ndarray:
+    """Boundary segments ``[S, 2]`` (sorted, unique) of a P1/P2 mesh, from its corner nodes.
+
+    2D: the edges that belong to exactly one triangle. 3D: the edges of the faces that belong to exactly
+    one tetrahedron. For 10-node (P2) tetrahedra each boundary edge is split at its mid-edge node into
+    two segments, so every boundary node is a segment end.
+    """
+    cells = np.asarray(cells, dtype=np.int64)
+    corners = cells[:, : dim + 1]
+    k = dim + 1
+    facets = np.sort(np.concatenate([np.delete(corners, i, axis=1) for i in range(k)]), axis=1)
+    uniq, count = np.unique(facets, axis=0, return_counts=True)
+    outer = uniq[count == 1]
+    if dim == 2:
+        return outer
+    edges = edges_from_cells(outer)
+    if cells.shape[1] != 10:
+        return edges
+    pairs = np.concatenate([cells[:, [i, j, 4 + k]] for k, (i, j) in enumerate(
+        ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)))])
+    pairs[:, :2] = np.sort(pairs[:, :2], axis=1)
+    key = pairs[:, 0] * (cells.max() + 1) + pairs[:, 1]
+    ukey, first = np.unique(key, return_index=True)
+    mid = pairs[first, 2][np.searchsorted(ukey, edges[:, 0] * (cells.max() + 1) + edges[:, 1])]
+    halves = np.concatenate([np.stack([edges[:, 0], mid], 1), np.stack([mid, edges[:, 1]], 1)])
+    return np.unique(np.sort(halves, axis=1), axis=0)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .integrator import Simulator
 from .mesh import disk_mesh, edges_from_cells, grid_triangles, trapezoid_plate
 from .scene import EffectSpec, Scene
 from .trajectory import Trajectory
@@ -50,7 +51,7 @@ def draw_poisson(u: float, nu: str | float) -> float:
     return float(nu)
 
 
-def build_plate_scene(seed: int, nu: str | float = "discrete") -> tuple[Scene, dict]:
+def build_plate_scene(seed: int, nu: str | float = "discrete", substeps: int | None = None) -> tuple[Scene, dict]:
     """The plate :class:`Scene` for ``seed`` and its scalar parameters (SPEC §1, Deformable Plate)."""
     rng = np.random.default_rng(seed)
     shape_id = int(rng.integers(9))
@@ -77,7 +78,7 @@ def build_plate_scene(seed: int, nu: str | float = "discrete") -> tuple[Scene, d
             EffectSpec("disk_contact", {"radius": radius, "center": (x0, y0), "velocity": (0.0, vy),
                                         "mesh": disk_nodes}),
         ],
-        dt=PLATE_DT, min_substeps=2, seed=seed, name="plate",
+        dt=PLATE_DT, min_substeps=2, substeps=substeps, seed=seed, name="plate",
     )
     params = {"shape_id": shape_id, "top_width": width, "top_offset": offset, "height": 2.0,
               "collider_radius": radius, "radius_factor": u_r, "start_x": x0, "start_y": y0,
@@ -85,13 +86,18 @@ def build_plate_scene(seed: int, nu: str | float = "discrete") -> tuple[Scene, d
     return scene, params
 
 
-def generate_plate(seed: int, nu: str | float = "discrete") -> Trajectory:
-    """Simulate one Deformable Plate trajectory (50 steps after the initial state), deterministic in seed."""
-    from .integrator import Simulator
+def generate_plate(seed: int, nu: str | float = "discrete", substeps: int | None = None,
+                  num_steps: int = PLATE_STEPS) -> Trajectory:
+    """Simulate one Deformable Plate trajectory (50 steps after the initial state), deterministic in seed.
 
-    scene, params = build_plate_scene(seed, nu)
+    ``substeps`` overrides the sub-steps per frame (default: 2, chosen by accuracy, SPEC §1); ``num_steps``
+    shortens the recording (refinement studies).
+    """
+
+
+    scene, params = build_plate_scene(seed, nu, substeps)
     sim = Simulator(scene)
-    res = sim.run(PLATE_STEPS)
+    res = sim.run(num_steps)
     params["substeps"] = res.substeps
     cells = grid_triangles(N_GRID, N_GRID)
     traj = Trajectory(

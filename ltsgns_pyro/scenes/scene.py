@@ -51,6 +51,21 @@ class Scene:
     seed: int | None = None
     name: str = "scene"
 
+    def __post_init__(self) -> None:
+        """Reject bad scalar input with a message naming the field (SPEC §1, bad input)."""
+        for name in ("youngs_modulus", "density", "dt"):
+            val = getattr(self, name)
+            if not (isinstance(val, (int, float, np.floating, np.integer)) and np.isfinite(val) and val > 0):
+                raise ValueError(f"Scene {self.name!r}: {name} must be positive and finite, got {val!r}")
+        if not np.isfinite(self.poisson_ratio):
+            raise ValueError(f"Scene {self.name!r}: poisson_ratio must be finite, got {self.poisson_ratio!r}")
+        for name in ("substeps", "min_substeps"):
+            val = getattr(self, name)
+            if val is None and name == "substeps":
+                continue
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 1:
+                raise ValueError(f"Scene {self.name!r}: {name} must be an integer >= 1, got {val!r}")
+
     @property
     def dim(self) -> int:
         return int(np.asarray(self.nodes).shape[1])

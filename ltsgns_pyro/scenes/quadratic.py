@@ -1,0 +1,151 @@
+"""Corotational quadratic (P2, 10-node) tetrahedra with a mean-dilatation volumetric term (SPEC §1, tissue).
+
+Linear tetrahedra lock in bending (a one- or few-element-thick flap is several times too stiff) and, as
+ν → 0.5, also volumetrically. This element removes both:
+
+* **P2 displacements** (4 corner + 6 mid-edge nodes, edge order 01, 02, 03, 12, 13, 23) represent the
+  linear strain variation of bending exactly, so one element through the thickness bends correctly;
+* **selective integration** (a P2/P0 mixed element): the deviatoric-plus-shear part
+  ``μ (∇u : ∇u + ∇u : ∇uᵀ)`` is integrated with the 4-point degree-2 rule (exact for straight P2), the
+  volumetric part ``λ (div u)²`` with the element-mean dilatation (the 1-point rule, exact for the mean of
+  the linear ``div u``). P2/P0 is inf-sup stable, so the element stays accurate as ν → 0.5.
+
+Small-strain stiffness ``K₀`` per element (Q1)::
+
+    K₀[(a,i),(b,j)] = Σ_q w_q V [μ δ_ij ∇N_a·∇N_b + μ ∂_j N_a ∂_i N_b] + λ V ∂̄_i N_a ∂̄_j N_b
+
+Corotation (as SOFA's element-wise corotational FEM): ``R`` is the rotation of the element-mean deformation
+gradient ``F̄ = F(centroid)`` (exact mean: F is linear in a straight P2 element), the force is
+``f_e = −R K₀ (Rᵀ x_e − X_e)`` (Q2) and the tangent ``K_e = R K₀ Rᵀ`` (Q3): zero force and exact tangent
+at any rigidly rotated rest state. Lumped mass: HRZ (diagonal-scaled consistent mass), corner nodes
+``1/36`` and mid-edge nodes ``4/27`` of the element mass (row-sum lumping would give negative corner masses).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .elasticity import CorotationalP1, _det, _polar_3d, lame_parameters, scatter_nodes
+
+EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+_A, _B = 0.5854101966249685, 0.1381966011250105
+QUAD_POINTS = np.array([[_A, _B, _B, _B], [_B, _A, _B, _B], [_B, _B, _A, _B], [_B, _B, _B, _A]])  # barycentric
+HRZ_SHARE = np.array([1 / 36] * 4 + [4 / 27] * 6)
+# reorienting a tet swaps corners 1 and 2; this permutes the 10 node columns consistently
+_SWAP12 = [0, 2, 1, 3, 5, 4, 6, 7, 9, 8]
+
+
+def p2_gradients(grad_l: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Gradients ``[Ne, 10, 3]`` of the P2 shape functions at barycentric point ``bary [4]``.
+
+    ``grad_l [Ne, 4, 3]`` are the (constant) gradients of the barycentric coordinates. Corners:
+    ``∇N_i = (4 L_i − 1) ∇L_i``; edge ``ij``: ``∇N_ij = 4 (L_j ∇L_i + L_i ∇L_j)``.
+    """
+    corner = (4.0 * bary - 1.0)[None, :, None] * grad_l
+    edge = [4.0 * (bary[j] * grad_l[:, i] + bary[i] * grad_l[:, j]) for i, j in EDGES]
+    return np.concatenate([corner, np.stack(edge, axis=1)], axis=1)
+
+
+@dataclass
+class CorotationalP2:
+    """Per-element reference data and the vectorised force / stiffness kernels (Q1–Q3)."""
+
+    cells: np.ndarray  # [Ne, 10]
+    volume: np.ndarray  # [Ne]
+    rest: np.ndarray  # [Ne, 10, 3] rest positions X_e
+    grads_q: np.ndarray  # [4, Ne, 10, 3] shape-function gradients at the quadrature points
+    grads_c: np.ndarray  # [Ne, 10, 3] at the centroid (mean dilatation, mean F)
+    grads_v: np.ndarray  # [4, Ne, 10, 3] at the corners (Jacobian checks)
+    k0: np.ndarray  # [Ne, 30, 30]
+    lam: float
+    mu: float
+
+    @classmethod
+    def build(cls, nodes: np.ndarray, cells: np.ndarray, youngs_modulus: float, poisson_ratio: float):
+        """Validate material and mesh (mid-edge nodes must sit at the edge midpoints) and precompute ``K₀``."""
+        nodes = np.asarray(nodes, dtype=np.float64)
+        cells = np.array(cells, dtype=np.int64)
+        if nodes.shape[1] != 3 or cells.ndim != 2 or cells.shape[1] != 10:
+            raise ValueError(f"Elasticity: P2 tetrahedra need [N, 3] nodes and [*, 10] cells, got {cells.shape}")
+        lam, mu = lame_parameters(youngs_modulus, poisson_ratio, 3)
+        oriented = orient_p2(nodes, cells)
+        X = nodes[oriented]
+        mids = np.stack([0.5 * (X[:, i] + X[:, j]) for i, j in EDGES], axis=1)
+        scale = np.linalg.norm(X[:, 1:4] - X[:, :1], axis=2).max(axis=1)
+        off = np.linalg.norm(X[:, 4:] - mids, axis=2).max(axis=1)
+        if (off > 1e-9 * scale).any():
+            e = int(np.argmax(off))
+            raise ValueError(f"Elasticity: P2 tetrahedron {e} has a mid-edge node off its edge midpoint (curved "
+                             "elements are not supported)")
+        p1 = CorotationalP1.build(nodes, oriented[:, :4], 1.0, 0.0)
+        gl = p1.grads
+        gq = np.stack([p2_gradients(gl, q) for q in QUAD_POINTS])
+        gc = p2_gradients(gl, np.full(4, 0.25))
+        gv = np.stack([p2_gradients(gl, np.eye(4)[k]) for k in range(4)])
+        ne = cells.shape[0]
+        V = p1.volume
+        k0 = np.zeros((ne, 30, 30))
+        for g in gq:
+            gg = np.matmul(g, np.swapaxes(g, 1, 2)) * (0.25 * mu * V)[:, None, None]
+            k0 += (gg[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]).reshape(ne, 30, 30)
+            h = g.reshape(ne, 30)
+            outer = (0.25 * mu * V)[:, None, None] * h[:, :, None] * h[:, None, :]
+            k0 += outer.reshape(ne, 10, 3, 10, 3).transpose(0, 3, 2, 1, 4).reshape(ne, 30, 30)
+        hc = gc.reshape(ne, 30)
+        k0 += (lam * V)[:, None, None] * hc[:, :, None] * hc[:, None, :]
+        return cls(oriented, V, X, gq, gc, gv, k0, lam, mu)
+
+    @property
+    def dim(self) -> int:
+        return 3
+
+    def mean_deformation_gradient(self, x: np.ndarray) -> np.ndarray:
+        """``F̄ [Ne, 3, 3]``, the element-mean (= centroid) deformation gradient."""
+        return np.matmul(np.swapaxes(x[self.cells], 1, 2), self.grads_c)
+
+    def jacobians(self, x: np.ndarray) -> np.ndarray:
+        """Smallest ``det F`` per element over the 4 quadrature points, the 4 corners and the centroid."""
+        xe = np.swapaxes(x[self.cells], 1, 2)
+        pts = [self.grads_c, *self.grads_q, *self.grads_v]
+        return np.min([_det(np.matmul(xe, g)) for g in pts], axis=0)
+
+    def lumped_mass_shares(self) -> np.ndarray:
+        """``[Ne, 10]`` fraction of each element's mass given to each node (HRZ lumping)."""
+        return np.broadcast_to(HRZ_SHARE, self.cells.shape)
+
+    def rotations_of(self, x: np.ndarray) -> np.ndarray:
+        """Element rotations ``R`` of ``F̄ = R S`` (polar decomposition)."""
+        return _polar_3d(self.mean_deformation_gradient(x))
+
+    def forces_and_rotations(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Element nodal forces ``[Ne, 10, 3] = −R K₀ (Rᵀ x_e − X_e)`` (Q2) and the rotations ``R``."""
+        R = self.rotations_of(x)
+        local = np.matmul(x[self.cells], R) - self.rest  # rows: (Rᵀ x_a)ᵀ − X_aᵀ
+        fl = -np.matmul(self.k0, local.reshape(-1, 30, 1)).reshape(-1, 10, 3)
+        return np.matmul(fl, np.swapaxes(R, 1, 2)), R
+
+    def nodal_forces(self, x: np.ndarray) -> np.ndarray:
+        """Assembled internal forces ``[N, 3]``."""
+        return scatter_nodes(self.cells, self.forces_and_rotations(x)[0], x.shape)
+
+    def stiffness_blocks(self, R: np.ndarray | None = None) -> np.ndarray:
+        """Element tangents ``[Ne, 30, 30]`` in ``(node, dim)`` order: ``R K₀ Rᵀ`` (Q3); ``R=None`` gives ``K₀``."""
+        if R is None:
+            return self.k0.copy()
+        ne = self.k0.shape[0]
+        k = self.k0.reshape(ne, 10, 3, 10, 3)
+        k = np.einsum("eij,eajbk->eaibk", R, k, optimize=True)
+        k = np.einsum("eaibk,elk->eaibl", k, R, optimize=True)
+        return k.reshape(ne, 30, 30)
+
+
+def orient_p2(nodes: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """``cells [Ne, 10]`` with positive corner orientation (swapping corners 1, 2 and their edges)."""
+    cells = np.array(cells, dtype=np.int64)
+    corners = nodes[cells[:, :4]]
+    det = _det(np.swapaxes(corners[:, 1:] - corners[:, :1], 1, 2))
+    neg = det < 0
+    cells[neg] = cells[neg][:, _SWAP12]
+    return cells

@@ -1,0 +1,104 @@
+"""Linear solves of the implicit step (SPEC §1 solver facts): SuperLU, reused as a CG preconditioner.
+
+The system matrix ``A = M + h D + h² K`` changes slowly between sub-steps (only the element rotations
+move), so a factorisation stays an excellent preconditioner for many sub-steps. :class:`StepSolver`
+keeps the last SuperLU factorisation (symmetric mode, ``MMD_AT_PLUS_A`` ordering) and solves with
+preconditioned conjugate gradients (``A`` is SPD); it refactorises when CG needs more than
+``max_iter`` iterations, or when the step length changes. Small systems are solved directly (dense
+Cholesky below ``DENSE_MAX_DOFS``).
+
+**Corotated preconditioner.** In a corotational model most of the change of ``A`` between sub-steps is
+rotation: ``A_now ≈ Q A_old Qᵀ`` with ``Q`` the block-diagonal per-node rotation since the
+factorisation. Given per-node rotations ``rot`` (polar factor of the mean rotation of a node's elements),
+the preconditioner is ``Q LU_old⁻¹ Qᵀ`` with ``Q = rot_now rot_oldᵀ`` — still SPD, and exact for a rigid
+rotation of the whole body.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+
+DIRECT_MAX_DOFS = 1500
+DENSE_MAX_DOFS = 400  # below this a dense Cholesky is faster than SuperLU (the plate: 144 free DOFs)
+
+
+def factorize(a: sp.csc_matrix):
+    """SuperLU factorisation of an SPD matrix with symmetric pivoting (SPEC §1 solver facts)."""
+    return splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+class StepSolver:
+    """Solve ``A x = b`` for a sequence of slowly changing SPD matrices on one sparsity pattern."""
+
+    def __init__(self, rtol: float = 1e-8, max_iter: int = 25, direct_max_dofs: int = DIRECT_MAX_DOFS) -> None:
+        self.rtol, self.max_iter, self.direct_max = float(rtol), int(max_iter), int(direct_max_dofs)
+        self._lu = None
+        self._key: float | None = None
+        self._rot: np.ndarray | None = None
+        self.factorizations = 0
+        self.cg_iterations = 0
+
+    def _factor(self, a: sp.csc_matrix, key: float, rot: np.ndarray | None = None):
+        self._lu, self._key, self._rot = factorize(a), key, rot
+        self.factorizations += 1
+        return self._lu
+
+    def solve(self, a: sp.csc_matrix, b: np.ndarray, key: float, reuse: bool = True,
+              rot: np.ndarray | None = None) -> np.ndarray:
+        """Solution of ``a x = b``; ``key`` (the step length) invalidates the cached factorisation.
+
+        ``rot [n, d, d]``: optional per-node rotations of the (whole-node) unknowns, for the corotated
+        preconditioner.
+        """
+        if a.shape[0] <= DENSE_MAX_DOFS:
+            return sla.cho_solve(sla.cho_factor(a.toarray(), check_finite=False), b, check_finite=False)
+        if not reuse or a.shape[0] <= self.direct_max:
+            return factorize(a).solve(b)
+        if self._lu is None or self._key != key:
+            return self._factor(a, key, rot).solve(b)
+        x, ok = self._pcg(a, b, rot)
+        if not ok:
+            x = self._factor(a, key, rot).solve(b)
+        return x
+
+    def _preconditioner(self, rot: np.ndarray | None):
+        lu = self._lu
+        if rot is None or self._rot is None:
+            return lu.solve
+        q = np.matmul(rot, np.swapaxes(self._rot, 1, 2))  # rotation since the factorisation, per node
+        qt = np.swapaxes(q, 1, 2).copy()
+        d = q.shape[1]
+
+        def apply(r: np.ndarray) -> np.ndarray:
+            y = lu.solve(np.matmul(qt, r.reshape(-1, d, 1)).ravel())
+            return np.matmul(q, y.reshape(-1, d, 1)).ravel()
+
+        return apply
+
+    def _pcg(self, a: sp.csc_matrix, b: np.ndarray, rot: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+        """Conjugate gradients preconditioned with the cached factorisation; ``(x, converged)``."""
+        lu = self._preconditioner(rot)
+        bn = np.linalg.norm(b)
+        if bn == 0.0:
+            return np.zeros_like(b), True
+        x = lu(b)
+        r = b - a @ x
+        z = lu(r)
+        p = z.copy()
+        rz = r @ z
+        for _ in range(self.max_iter):
+            if np.linalg.norm(r) <= self.rtol * bn:
+                return x, True
+            ap = a @ p
+            alpha = rz / (p @ ap)
+            x += alpha * p
+            r -= alpha * ap
+            self.cg_iterations += 1
+            z = lu(r)
+            rz_new = r @ z
+            p = z + (rz_new / rz) * p
+            rz = rz_new
+        return x, bool(np.linalg.norm(r) <= self.rtol * bn)
