@@ -42,7 +42,8 @@ def _generate_one(job: tuple[str, int, str, int, str | float, int | None]) -> tu
     for attempt in range(MAX_ATTEMPTS):
         seed = trajectory_seed(base_seed, split, index, attempt)
         try:
-            return GENERATORS[task](seed, nu=nu, substeps=substeps), rejected
+            kw = {} if substeps is None else {"substeps": substeps}
+            return GENERATORS[task](seed, nu=nu, **kw), rejected
         except SimulationError as e:
             rejected.append((seed, str(e)))
     raise SimulationError(
