@@ -88,11 +88,18 @@ class GMM:
         return torch.cholesky_inverse(self.chol)
 
 
+def _per_component_matvec(M: Tensor, x: Tensor) -> Tensor:
+    """``M [B, K, d, d]`` times every ``x [..., B, K, d]``, as one batched matmul per component."""
+    B, K, d = x.shape[-3:]
+    lead = x.shape[:-3]
+    xs = x.reshape(-1, B, K, d).permute(1, 2, 0, 3)  # [B, K, n, d]
+    return (xs @ M.transpose(-1, -2)).permute(2, 0, 1, 3).reshape(*lead, B, K, d)
+
+
 def _whiten(gmm: GMM, z: Tensor) -> tuple[Tensor, Tensor]:
     """Return ``diff = z - mu [..., B, K, d]`` and ``y = L^{-1} diff``."""
     diff = z.unsqueeze(-2) - gmm.means  # [..., B, K, d]
-    y = torch.einsum("bkij,...bkj->...bki", gmm.chol_inv, diff)
-    return diff, y
+    return diff, _per_component_matvec(gmm.chol_inv, diff)
 
 
 def _log_det(chol: Tensor) -> Tensor:
@@ -130,7 +137,7 @@ def mixture_terms(gmm: GMM, z: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     joint = gmm.log_weights + comp
     log_q = torch.logsumexp(joint, dim=-1)
     resp = torch.softmax(joint, dim=-1)
-    prec_diff = torch.einsum("bkji,...bkj->...bki", gmm.chol_inv, y)  # L^{-T} L^{-1} (z - mu)
+    prec_diff = _per_component_matvec(gmm.chol_inv.transpose(-1, -2), y)  # L^{-T} L^{-1} (z - mu)
     grad = -(resp.unsqueeze(-1) * prec_diff).sum(-2)
     return log_q, grad, comp, prec_diff
 
@@ -147,12 +154,12 @@ def log_prob_and_grad(gmm: GMM, z: Tensor) -> tuple[Tensor, Tensor]:
 def precision_times_diff(gmm: GMM, z: Tensor) -> Tensor:
     r""":math:`\Lambda_k (z - \mu_k)` for every component, ``z [..., B, d] -> [..., B, K, d]``."""
     _, y = _whiten(gmm, z)
-    return torch.einsum("bkji,...bkj->...bki", gmm.chol_inv, y)
+    return _per_component_matvec(gmm.chol_inv.transpose(-1, -2), y)
 
 
 def sample_components(gmm: GMM, eps: Tensor) -> Tensor:
     r"""Per-component samples :math:`z = \mu_k + L_k \epsilon`: ``eps [B, K, N, d] -> [B, K, N, d]``."""
-    return gmm.means.unsqueeze(-2) + (gmm.chol.unsqueeze(-3) @ eps.unsqueeze(-1)).squeeze(-1)
+    return gmm.means.unsqueeze(-2) + eps @ gmm.chol.transpose(-1, -2)  # one [N, d] x [d, d] product per component
 
 
 def sample(gmm: GMM, num_samples: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:

@@ -13,6 +13,7 @@ Order within an iteration (a loop over *iterations* only, never over tasks):
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -29,7 +30,13 @@ from .sample_selection import SampleBuffer, draw_fresh
 from .stepsize import adapt_stepsize
 from .weight_update import update_weights
 
-__all__ = ["IterationInfo", "SemtruxState", "run_semtrux", "semtrux_step"]
+__all__ = [
+    "IterationInfo", "NonFiniteTargetError", "SemtruxState", "nonfinite_summary", "run_semtrux", "semtrux_step"
+]
+
+
+class NonFiniteTargetError(FloatingPointError):
+    """The target returned non-finite values at SEMTRUX samples and ``nonfinite="raise"`` was set."""
 
 
 @dataclass
@@ -43,7 +50,9 @@ class SemtruxState:
 
 @dataclass
 class IterationInfo:
-    """Diagnostics of one iteration, all ``[B, K]``: the ε used, acceptance, log η, KL(new‖old), reward, ESS."""
+    """Diagnostics of one iteration: ``[B, K]`` the ε used, acceptance, log η, KL(new‖old), reward, ESS;
+    ``[B]`` the number of fresh samples with a non-finite target value or gradient (``num_nonfinite``),
+    of which NaN values (``num_nan``), and the number of fresh samples per task (``num_samples``)."""
 
     stepsize: Tensor
     accepted: Tensor
@@ -51,6 +60,9 @@ class IterationInfo:
     kl: Tensor
     reward: Tensor
     ess: Tensor
+    num_nonfinite: Tensor | None = None
+    num_nan: Tensor | None = None
+    num_samples: int = 0
 
 
 @contextmanager
@@ -65,6 +77,31 @@ def _threads(n: int | None) -> Iterator[None]:
             torch.set_num_threads(previous)
 
 
+def nonfinite_summary(infos: list[IterationInfo], task_ids: Tensor) -> str | None:
+    """A one-line account of the non-finite target values in ``infos`` (None if there were none)."""
+    counted = [i for i in infos if i.num_nonfinite is not None and i.num_nan is not None]
+    if not counted or not any(bool(i.num_nonfinite.any()) for i in counted):  # type: ignore[union-attr]
+        return None
+    return _summary(torch.stack([i.num_nonfinite for i in counted]), torch.stack([i.num_nan for i in counted]),
+                    counted[0].num_samples, task_ids)
+
+
+def _summary(n_bad_it: Tensor, n_nan_it: Tensor, num_samples: int, task_ids: Tensor) -> str:
+    """``n_bad_it, n_nan_it [iterations, B]`` counts of ``num_samples`` fresh samples per task."""
+    n_bad, n_nan = n_bad_it.sum(0), n_nan_it.sum(0)
+    total = num_samples * n_bad_it.shape[0] * len(task_ids)
+    worst = torch.argsort(n_bad, descending=True)[: min(5, int((n_bad > 0).sum()))]
+    msg = (f"{int(n_bad.sum())} of {total} target evaluations were not finite ({int(n_nan.sum())} NaN, "
+           f"{int(n_bad.sum() - n_nan.sum())} ±inf or with a non-finite gradient) in {int((n_bad > 0).sum())} of "
+           f"{len(task_ids)} tasks over {n_bad_it.shape[0]} iterations; most in tasks "
+           f"{task_ids[worst].tolist()} ({n_bad[worst].tolist()} samples)")
+    all_bad = (n_bad_it >= num_samples).any(0)
+    if bool(all_bad.any()):
+        msg += (f"; tasks {task_ids[all_bad][:5].tolist()} had no finite sample in some iteration (their "
+                "mixtures could not move then)")
+    return msg
+
+
 def semtrux_step(
     gmm: GMM,
     state: SemtruxState,
@@ -74,16 +111,32 @@ def semtrux_step(
     task_ids: Tensor,
     buffer: SampleBuffer | None = None,
 ) -> tuple[GMM, SemtruxState, IterationInfo]:
-    """One SEMTRUX iteration for the tasks ``task_ids`` (rows of ``gmm`` and ``state``)."""
+    """One SEMTRUX iteration for the tasks ``task_ids`` (rows of ``gmm`` and ``state``).
+
+    Raises:
+        NonFiniteTargetError: with ``config.nonfinite == "raise"``, if any sample's target value or
+            gradient is not finite.
+    """
     buffer = buffer if buffer is not None else SampleBuffer(0)
     with _threads(config.algebra_threads):
         z = draw_fresh(gmm, config.samples_per_component, seed, task_ids, state.step)
     log_p, grad_p = target.log_density_and_grad(z)
     with _threads(config.algebra_threads):
-        samples = buffer.add(gmm, z, log_p.to(torch.float64), grad_p.to(torch.float64))
-        est = stein_estimate(gmm, samples)
+        log_p, grad_p = log_p.to(torch.float64), grad_p.to(torch.float64)
+        nonfinite = ~(torch.isfinite(log_p) & torch.isfinite(grad_p).all(-1))  # [S, B]
+        num_nonfinite, num_nan = nonfinite.sum(0), torch.isnan(log_p).sum(0)
+        if config.nonfinite == "raise" and bool(num_nonfinite.any()):
+            raise NonFiniteTargetError(
+                "SEMTRUX: " + _summary(num_nonfinite[None], num_nan[None], z.shape[0], task_ids)
+                + " (nonfinite='raise'; "
+                "'warn' drops such samples, 'penalize' pushes the mixture out of a forbidden region)"
+            )
+        samples = buffer.add(gmm, z, log_p, grad_p)
+        penalty = config.nonfinite_penalty if config.nonfinite == "penalize" else None
+        est = stein_estimate(gmm, samples, penalty)
         stepsize = adapt_stepsize(state.stepsize, est.reward, state.last_reward, config)
-        tr = trust_region_update(gmm, est.R, est.r, stepsize, config.bisection_steps, config.max_log_eta)
+        tr = trust_region_update(gmm, est.R, est.r, stepsize, config.bisection_steps, config.max_log_eta,
+                                 config.eta_search, config.newton_steps)
         log_w = gmm.log_weights
         if config.update_weights and gmm.num_components > 1:
             log_w = update_weights(log_w, est.reward, config.weight_stepsize, config.min_weight)
@@ -93,7 +146,8 @@ def semtrux_step(
         last_reward=torch.where(torch.isfinite(est.reward), est.reward, state.last_reward),
         step=state.step + 1,
     )
-    info = IterationInfo(stepsize, tr.accepted, tr.log_eta, tr.kl, est.reward, est.ess)
+    info = IterationInfo(stepsize, tr.accepted, tr.log_eta, tr.kl, est.reward, est.ess, num_nonfinite, num_nan,
+                         z.shape[0])
     return new_gmm, new_state, info
 
 
@@ -105,12 +159,24 @@ def run_semtrux(
     num_iters: int,
     seed: int,
     task_ids: Tensor,
+    buffer: SampleBuffer | None = None,
 ) -> tuple[GMM, SemtruxState, list[IterationInfo]]:
-    """``num_iters`` iterations; the sample buffer (for reuse) lives only within this call."""
-    buffer = SampleBuffer(config.reuse_iterations)
+    """``num_iters`` iterations. ``buffer`` (default: a fresh one) carries the reused samples; pass one
+    started from stored per-task history to continue it, and read ``buffer.history`` afterwards.
+
+    With ``config.nonfinite == "warn"`` a single ``RuntimeWarning`` summarises the non-finite target
+    values of the call (counts per task are in every :class:`IterationInfo`).
+    """
+    buffer = buffer if buffer is not None else SampleBuffer(config.reuse_iterations)
     infos: list[IterationInfo] = []
     with torch.no_grad():
         for _ in range(num_iters):
             gmm, state, info = semtrux_step(gmm, state, target, config, seed, task_ids, buffer)
             infos.append(info)
+    if config.nonfinite == "warn":
+        msg = nonfinite_summary(infos, task_ids)
+        if msg is not None:
+            warnings.warn(f"SEMTRUX: {msg}; these samples were dropped from the estimates (nonfinite='warn'): "
+                          "a forbidden region is then ignored -- use nonfinite='penalize' to move the mixture "
+                          "out of it, or 'raise'", RuntimeWarning, stacklevel=3)
     return gmm, state, infos

@@ -12,7 +12,9 @@ parameters
 
 :math:`\eta = 1` is the full natural-gradient (Newton) step — for a Gaussian target and exact estimates
 it lands on the target — and a larger :math:`\eta` is a smaller step (:math:`\eta\to\infty` keeps the component).
-The smallest feasible :math:`\eta` is found by a vectorised bisection on :math:`\log\eta\in[0,\log\eta_{max}]`;
+The smallest feasible :math:`\eta` is found from the closed-form KL by Newton steps on :math:`\log\eta`
+(:mod:`.eta_search`; one candidate built per component) or, selectable, by the original vectorised
+bisection on :math:`\log\eta\in[0,\log\eta_{max}]` (33 candidates per component);
 a candidate is feasible when :math:`\Lambda'` is positive definite (``torch.linalg.cholesky_ex`` info 0),
 the resulting covariance :math:`L'L'^\top` factorises too (a numerical guard against near-singular
 steps that an unbounded ε would allow), every number is finite and
@@ -23,11 +25,13 @@ feasible it is taken; if not even :math:`\eta_{max}` is, the component is kept b
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor
 
 from ..gmm import GMM, gaussian_kl, precision_to_chol
+from .eta_search import eta_problem, newton_log_eta
 
 __all__ = ["TrustRegionResult", "trust_region_update"]
 
@@ -61,14 +65,57 @@ def _candidate(
 
 
 def trust_region_update(
-    gmm: GMM, R: Tensor, r: Tensor, eps: Tensor, bisection_steps: int = 30, max_log_eta: float = 35.0
+    gmm: GMM,
+    R: Tensor,
+    r: Tensor,
+    eps: Tensor,
+    bisection_steps: int = 30,
+    max_log_eta: float = 35.0,
+    search: Literal["newton", "bisection"] = "newton",
+    newton_steps: int = 12,
 ) -> TrustRegionResult:
-    """Update every component within its KL bound ``eps [B, K]``; infeasible ones stay unchanged."""
+    """Update every component within its KL bound ``eps [B, K]``; infeasible ones stay unchanged.
+
+    ``search="newton"`` finds log η from the closed-form KL (:mod:`.eta_search`) and builds one candidate;
+    components where that candidate fails the numerical feasibility checks (round-off at the boundary)
+    are redone by the bisection. ``search="bisection"`` is the original bisection on log η
+    (``bisection_steps`` candidates per component).
+    """
+    if search not in ("newton", "bisection"):
+        raise ValueError(f"search must be 'newton' or 'bisection', got {search!r}")
     prec = gmm.precisions()
     prec = 0.5 * (prec + prec.transpose(-1, -2))
     h = (prec @ gmm.means.unsqueeze(-1)).squeeze(-1)
     R = torch.nan_to_num(R, nan=torch.inf)  # a NaN estimate must make every candidate infeasible
     r = torch.nan_to_num(r, nan=torch.inf)
+    if search == "bisection":
+        return _bisection(gmm, prec, h, R, r, eps, bisection_steps, max_log_eta)
+    problem = eta_problem(gmm.chol, R, r, gmm.means)
+    log_eta, full_ok, hi_ok = newton_log_eta(problem, eps, max_log_eta, newton_steps)
+    mean, L, kl, ok = _candidate(prec, h, R, r, gmm, eps, log_eta)
+    redo = problem.valid & ~(ok & (full_ok | hi_ok))
+    if redo.any():
+        ref = _bisection(gmm, prec, h, R, r, eps, bisection_steps, max_log_eta)
+        return _result(gmm, torch.where(redo[..., None], ref.means, mean),
+                       torch.where(redo[..., None, None], ref.chol, L),
+                       torch.where(redo, ref.accepted, ok & (full_ok | hi_ok)),
+                       torch.where(redo, ref.log_eta, log_eta), torch.where(redo, ref.kl, kl))
+    return _result(gmm, mean, L, ok & (full_ok | hi_ok), log_eta, kl)
+
+
+def _result(gmm: GMM, mean: Tensor, L: Tensor, accepted: Tensor, log_eta: Tensor, kl: Tensor) -> TrustRegionResult:
+    return TrustRegionResult(
+        means=torch.where(accepted[..., None], mean, gmm.means),
+        chol=torch.where(accepted[..., None, None], L, gmm.chol),
+        accepted=accepted,
+        log_eta=torch.where(accepted, log_eta, torch.full_like(log_eta, torch.inf)),
+        kl=torch.where(accepted, kl, torch.zeros_like(kl)),
+    )
+
+
+def _bisection(gmm: GMM, prec: Tensor, h: Tensor, R: Tensor, r: Tensor, eps: Tensor, bisection_steps: int,
+               max_log_eta: float) -> TrustRegionResult:
+    """The original search: η = 1 if feasible, else bisection on log η in [0, max_log_eta]."""
     zeros = torch.zeros_like(eps)
     _, _, _, full_ok = _candidate(prec, h, R, r, gmm, eps, zeros)
     hi = torch.full_like(eps, max_log_eta)
@@ -81,11 +128,5 @@ def trust_region_update(
         lo = torch.where(ok, lo, mid)
     log_eta = torch.where(full_ok, zeros, hi)
     mean, L, kl, ok = _candidate(prec, h, R, r, gmm, eps, log_eta)
-    accepted = ok & (full_ok | hi_ok)
-    return TrustRegionResult(
-        means=torch.where(accepted[..., None], mean, gmm.means),
-        chol=torch.where(accepted[..., None, None], L, gmm.chol),
-        accepted=accepted,
-        log_eta=torch.where(accepted, log_eta, torch.full_like(log_eta, torch.inf)),
-        kl=torch.where(accepted, kl, zeros),
-    )
+    # a result that comes back with ok & ~(full_ok | hi_ok) is impossible: hi only moves to feasible points
+    return _result(gmm, mean, L, ok & (full_ok | hi_ok), log_eta, kl)

@@ -17,17 +17,28 @@ class SemtruxConfig:
         dim: d, dimension of the latent site (paper: 8).
         samples_per_component: N_c fresh samples drawn from every component per iteration (paper 20–40).
         reuse_iterations: 0 = fresh samples only; m > 0 also reuses the samples of the previous m
-            iterations *of the same ``update`` call*, importance-weighted against the count-weighted
-            mixture of the Gaussians that generated them (the target may change between calls, e.g. when
-            θ is trained, so nothing is reused across calls).
+            iterations, importance-weighted against the count-weighted mixture of the Gaussians that
+            generated them. The buffer is kept per task row in the guide's state (and ``state_dict``), so
+            it carries over between ``update`` calls; if the target changes between calls (θ trained),
+            call ``GMMGuide.clear_sample_history()`` first.
         stepsize_mode: "adaptive" (ε ×``stepsize_increase`` if the component's reward improved, else
             ×``stepsize_decrease``, clipped to [``min_stepsize``, ``max_stepsize``]) or "fixed".
         initial_stepsize: ε at initialisation (the reference meta-learning runs use a fixed 0.01).
         weight_stepsize: β_w in log w ← log_softmax(log w + β_w · E_k[δ]).
         min_weight: floor on every component weight (then renormalised); 0 disables the floor.
         update_weights: whether to run the weight update at all (K = 1 ignores it).
-        bisection_steps: iterations of the bisection on log η.
+        eta_search: how the trust-region multiplier is found: "newton" (closed-form KL, Newton on log η,
+            see :mod:`.eta_search`) or "bisection" (the original search, ``bisection_steps`` candidates).
+        newton_steps: safeguarded Newton iterations on log η.
+        bisection_steps: iterations of the bisection on log η (also the fallback of "newton").
         max_log_eta: upper end of the bracket, log η_max (η ≥ 1 always: η = 1 is the full natural step).
+        nonfinite: what to do with samples at which the target (or its gradient) is not finite, e.g. a
+            forbidden region ``pyro.factor("c", torch.where(ok, 0., -inf))``: "warn" (default) drops them
+            from the estimates and warns once per ``update`` call with the counts (also in every
+            :class:`IterationInfo`); "raise" raises :class:`NonFiniteTargetError`; "penalize" keeps them
+            with log p̃ lowered by ``nonfinite_penalty`` (see ``stein_estimate``), so the mixture moves out
+            of the forbidden region.
+        nonfinite_penalty: the penalty P (nats) of "penalize".
         algebra_threads: torch intra-op threads for the GMM algebra of an iteration (not for the target
             evaluation); the many tiny batched 8×8 operations run fastest, and immune to CPU
             oversubscription, on one thread. ``None`` leaves torch's setting alone.
@@ -46,8 +57,12 @@ class SemtruxConfig:
     weight_stepsize: float = 1.0
     min_weight: float = 1e-8
     update_weights: bool = True
+    eta_search: Literal["newton", "bisection"] = "newton"
+    newton_steps: int = 12
     bisection_steps: int = 30
     max_log_eta: float = 35.0
+    nonfinite: Literal["raise", "warn", "penalize"] = "warn"
+    nonfinite_penalty: float = 20.0
     algebra_threads: int | None = 1
 
     def __post_init__(self) -> None:
@@ -61,7 +76,11 @@ class SemtruxConfig:
             "0 < min_stepsize <= max_stepsize": 0 < self.min_stepsize <= self.max_stepsize,
             "0 <= min_weight < 1 / num_components": 0 <= self.min_weight < 1.0 / self.num_components,
             "bisection_steps >= 1": self.bisection_steps >= 1,
+            "eta_search in {'newton', 'bisection'}": self.eta_search in ("newton", "bisection"),
+            "newton_steps >= 1": self.newton_steps >= 1,
             "max_log_eta > 0": self.max_log_eta > 0,
+            "nonfinite in {'raise', 'warn', 'penalize'}": self.nonfinite in ("raise", "warn", "penalize"),
+            "nonfinite_penalty > 0": self.nonfinite_penalty > 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

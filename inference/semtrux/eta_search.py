@@ -1,0 +1,118 @@
+r"""Closed-form KL of the trust-region candidate as a function of η, and a Newton search on log η (SPEC §6).
+
+For a component :math:`\mathcal N(\mu, \Sigma)`, :math:`\Sigma = LL^\top`, and the quadratic reward model
+``R, r`` (gradient part :math:`g = r - R\mu`), the candidate of :mod:`.component_update` is
+:math:`\Lambda'(\eta) = \Lambda + R/\eta`, :math:`h'(\eta) = \Lambda\mu + r/\eta`. One symmetric
+eigendecomposition per component,
+
+.. math::
+
+    L^\top R L = V \operatorname{diag}(\lambda) V^\top, \qquad c = V^\top L^\top g,
+
+diagonalises every candidate at once: :math:`\Sigma'(\eta) = LV\operatorname{diag}(\eta/(\eta+\lambda))V^\top L^\top`,
+:math:`\mu'(\eta) - \mu = LV\,(c/(\eta+\lambda))`, it is positive definite iff :math:`\eta+\lambda_i>0`, and
+
+.. math::
+
+    \mathrm{KL}(\eta) = \mathrm{KL}(\mathcal N'_\eta\,\|\,\mathcal N)
+      = \tfrac12\sum_i\Big[x_i - 1 - \log x_i + \frac{c_i^2}{(\eta+\lambda_i)^2}\Big],
+      \qquad x_i = \frac{\eta}{\eta+\lambda_i},
+
+    \frac{d\,\mathrm{KL}}{d\eta} = -\tfrac12\sum_i\Big[\frac{\lambda_i^2}{\eta(\eta+\lambda_i)^2}
+      + \frac{2c_i^2}{(\eta+\lambda_i)^3}\Big] \le 0 .
+
+So KL is decreasing in η on the positive-definite domain and ``KL(η) = ε`` has one root. It is found by
+Newton's method on :math:`u = \log\eta` for :math:`\phi(u) = \log\mathrm{KL}(e^u) - \log\varepsilon`
+(nearly linear in u: KL ~ η⁻² for large η), safeguarded by a bracket that falls back to bisection
+whenever a Newton step leaves it. Each evaluation is O(d) per component instead of the Cholesky
+factorisations, triangular solves and KL of a full candidate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["EtaProblem", "closed_form_kl", "eta_problem", "newton_log_eta"]
+
+
+@dataclass
+class EtaProblem:
+    """Eigen-data per component ``[B, K, d]``: ``lam`` (eigenvalues of LᵀRL) and ``c`` (Vᵀ Lᵀ g)."""
+
+    lam: Tensor
+    c: Tensor
+    valid: Tensor  # [B, K] the estimate was finite
+
+
+def eta_problem(chol: Tensor, R: Tensor, r: Tensor, means: Tensor) -> EtaProblem:
+    """Eigendecomposition of ``LᵀRL`` and the rotated gradient for every component (one ``eigh`` call)."""
+    valid = torch.isfinite(R).all(-1).all(-1) & torch.isfinite(r).all(-1)
+    Rv = torch.where(valid[..., None, None], R, torch.zeros_like(R))
+    rv = torch.where(valid[..., None], r, torch.zeros_like(r))
+    g = rv - (Rv @ means.unsqueeze(-1)).squeeze(-1)
+    Lt = chol.transpose(-1, -2)
+    M = Lt @ Rv @ chol
+    M = 0.5 * (M + M.transpose(-1, -2))
+    lam, V = torch.linalg.eigh(M)
+    c = (V.transpose(-1, -2) @ (Lt @ g.unsqueeze(-1))).squeeze(-1)
+    ok = valid & torch.isfinite(lam).all(-1) & torch.isfinite(c).all(-1)
+    return EtaProblem(lam, c, ok)
+
+
+def closed_form_kl(p: EtaProblem, log_eta: Tensor) -> tuple[Tensor, Tensor]:
+    """``(KL, dKL/dlog η)`` at ``log_eta [B, K]``; ``+inf`` where the candidate is not positive definite."""
+    eta = torch.exp(log_eta).unsqueeze(-1)
+    t = eta + p.lam
+    pd = (t > 0).all(-1)
+    t = torch.where(t > 0, t, torch.ones_like(t))
+    x = eta / t
+    kl = 0.5 * (x - 1.0 - torch.log(x) + p.c * p.c / (t * t)).sum(-1)
+    dkl_deta = -0.5 * (p.lam * p.lam / (eta * t * t) + 2.0 * p.c * p.c / (t * t * t)).sum(-1)
+    inf = torch.full_like(kl, torch.inf)
+    return torch.where(pd, kl, inf), torch.where(pd, dkl_deta * eta.squeeze(-1), torch.zeros_like(kl))
+
+
+def newton_log_eta(
+    p: EtaProblem, eps: Tensor, max_log_eta: float, iters: int = 12, nudge: float = 1e-9
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Smallest ``log η ∈ [0, max_log_eta]`` with ``KL(η) <= ε``, to about ``nudge`` on the feasible side.
+
+    Returns ``(log_eta, full_ok, hi_ok)`` ``[B, K]``: ``full_ok`` — η = 1 is feasible (log η = 0 is
+    returned); ``hi_ok`` — η_max is feasible (otherwise no step is; ``log_eta`` is then ``max_log_eta``).
+    """
+    target = torch.log(eps)
+    zeros = torch.zeros_like(eps)
+    kl0, _ = closed_form_kl(p, zeros)
+    hi = torch.full_like(eps, max_log_eta)
+    kl_hi, _ = closed_form_kl(p, hi)
+    full_ok = p.valid & (torch.log(kl0) <= target)
+    hi_ok = p.valid & (torch.log(kl_hi) <= target)
+    # bracket [lo, hi] with phi(lo) > 0 (or not PD) and phi(hi) <= 0; start at η = 1 or just above the
+    # positive-definiteness boundary η = -λ_min
+    lo = zeros.clone()
+    lam_min = p.lam.min(-1).values
+    boundary = torch.log(torch.clamp(-lam_min, min=1.0))
+    u = torch.minimum(torch.where(lam_min < -1.0, boundary + 1e-3, zeros), hi)
+    for _ in range(iters):
+        kl, dkl = closed_form_kl(p, u)
+        phi = torch.log(kl) - target
+        feasible = phi <= 0
+        hi = torch.where(feasible, torch.minimum(hi, u), hi)
+        lo = torch.where(feasible, lo, torch.maximum(lo, u))
+        slope = dkl / kl  # d log KL / d log η (< 0)
+        nxt = u - phi / slope
+        inside = torch.isfinite(nxt) & (nxt >= lo) & (nxt <= hi)
+        done = (phi.abs() < 1e-12) | ~torch.isfinite(phi) & (hi - lo < 1e-12)
+        u = torch.where(done, u, torch.where(inside, nxt, 0.5 * (lo + hi)))
+        if bool((done | full_ok | ~hi_ok).all()):
+            break
+    # Newton converges from below: step past the root to the feasible side, away from round-off at KL = ε
+    u = u + nudge * torch.clamp(u.abs(), min=1.0)
+    kl, _ = closed_form_kl(p, u)
+    u = torch.where(torch.log(kl) <= target, u, hi + nudge * torch.clamp(hi.abs(), min=1.0))
+    u = torch.clamp(u, max=max_log_eta)
+    log_eta = torch.where(full_ok, zeros, torch.where(hi_ok, u, torch.full_like(u, max_log_eta)))
+    return log_eta, full_ok, hi_ok
