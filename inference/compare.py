@@ -15,15 +15,19 @@ samples (in "seconds" mode set ``method_options={"NUTS": {"budgets": [...]}}``, 
 Methods: a SEMTRUX variant name (:data:`~inference.semtrux.VARIANTS`, e.g. "SEMTRUX",
 "SEMTRUX_FIXED"), one of :data:`~inference.svi.SVI_GUIDES`, or "NUTS"; a label ``"NAME@tag"`` runs
 ``NAME`` with ``method_options["NAME@tag"]`` (e.g. two learning rates). Options:
-SEMTRUX — any :class:`SemtruxConfig` field plus ``seed``; SVI — ``lr``, ``num_particles``,
-``num_components``, ``seed``, ``guide_kwargs``; NUTS — ``budgets``, ``num_chains``, ``seed``.
+SEMTRUX — any :class:`SemtruxConfig` field plus ``seed``; SVI — ``lr``,
+``lr_decay``, ``clip_norm``, ``num_particles``, ``num_components``, ``seed``, ``guide_kwargs``
+(see :class:`~inference.svi.SVIRunner`); NUTS — ``budgets``, ``num_chains``, ``seed``.
 
 Reference: a :class:`~inference.toy_models.ToyProblem` (exact moments and sampler), a dict with
 ``mean``/``cov`` and optionally ``samples``, a tensor of reference samples ``[n, B, d]``, or ``"nuts"``
 (``method_options["reference"]`` are passed to :func:`~inference.mcmc.nuts_posterior`).
 Each row: method, budget, iterations, wall_s, num_evals (target evaluations: (sample, task) pairs at
-which log p̃ and its gradient were computed), elbo (per task, NaN for NUTS) and the
-:func:`~inference.metrics.posterior_accuracy` fields. Saved as ``compare.csv`` and ``compare.png``
+which log p̃ and its gradient were computed), elbo (per task, NaN for NUTS), the
+:func:`~inference.metrics.posterior_accuracy` fields and ``error`` (empty; for a method that raised, one
+row with the exception and NaN metrics, unless ``record_failures=False``). With ``warmup=True`` every
+method first runs two steps (NUTS: a 5-sample chain) on a throwaway instance, so the timed run does not
+pay for one-off set-up. Saved as ``compare.csv`` and ``compare.png``
 (``accuracy_key`` against wall time, log-log) in ``out_dir``. ``extra_metrics(samples [n, B, d])``
 adds columns (e.g. the mass of each mode of a bimodal posterior).
 """
@@ -51,7 +55,8 @@ from .target import inspect_site
 __all__ = ["ROW_FIELDS", "SemtruxRunner", "compare", "plot_rows", "time_to_threshold", "write_csv"]
 
 ROW_FIELDS = (
-    "method", "budget", "iterations", "wall_s", "num_evals", "elbo", "mean_err", "cov_err", "moment_err", "swd"
+    "method", "budget", "iterations", "wall_s", "num_evals", "elbo", "mean_err", "cov_err", "moment_err", "swd",
+    "error",
 )
 
 
@@ -129,6 +134,8 @@ def compare(
     accuracy_key: str = "moment_err",
     extra_metrics: Callable[[Tensor], dict[str, float]] | None = None,
     verbose: bool = False,
+    warmup: bool = True,
+    record_failures: bool = True,
 ) -> list[dict[str, Any]]:
     """Run every method with the budgets and return (and save) the table of rows; see the module docstring."""
     if budget_kind not in ("iterations", "seconds"):
@@ -143,20 +150,34 @@ def compare(
     _EXTRA[0] = extra_metrics
     for label in methods:
         name, options = label.split("@")[0], dict(opts.get(label, {}))
-        if name.upper() == "NUTS":
-            rows += _run_nuts(label, model, args, kwargs, site, budgets, budget_kind, options, ref)
-        else:
-            if name.upper() in VARIANTS:
-                runner: Any = SemtruxRunner(model, args, kwargs, site, name, options)
-            elif name in SVI_GUIDES:
-                runner = SVIRunner(model, args, kwargs, site, guide=name, **options)
+        try:
+            if name.upper() == "NUTS":
+                new_rows = _run_nuts(label, model, args, kwargs, site, budgets, budget_kind, options, ref, warmup)
             else:
-                raise ValueError(f"unknown method {name!r}: use a SEMTRUX variant {sorted(VARIANTS)}, "
-                                 f"one of {SVI_GUIDES} or 'NUTS'")
-            rows += _run_stepped(label, runner, budgets, budget_kind, ref, num_eval_samples, elbo_particles)
+                if not (name.upper() in VARIANTS or name in SVI_GUIDES):
+                    raise ValueError(f"unknown method {name!r}: use a SEMTRUX variant {sorted(VARIANTS)}, "
+                                     f"one of {SVI_GUIDES} or 'NUTS'")
+
+                def make(name: str = name, options: dict = options) -> Any:
+                    if name.upper() in VARIANTS:
+                        return SemtruxRunner(model, args, kwargs, site, name, options)
+                    return SVIRunner(model, args, kwargs, site, guide=name, **options)
+
+                if warmup:  # first calls pay for lazy set-up (autograd graphs, allocator): not part of the timing
+                    throwaway = make()
+                    for _ in range(2):
+                        throwaway.step()
+                new_rows = _run_stepped(label, make(), budgets, budget_kind, ref, num_eval_samples, elbo_particles)
+        except Exception as err:  # noqa: BLE001 -- a failing method is a result (a failed row), not an abort
+            if not record_failures:
+                raise
+            new_rows = [_failed_row(label, err)]
+        rows += new_rows
         if verbose:
-            for r in rows:
-                if r["method"] == label:
+            for r in new_rows:
+                if r.get("error"):
+                    print(f"  {label:>26s} FAILED: {r['error']}", flush=True)
+                else:
                     print(f"  {label:>26s} budget={r['budget']:<8g} wall={r['wall_s']:8.3f}s "
                           f"evals={r['num_evals']:<10d} {accuracy_key}={r[accuracy_key]:.4f}", flush=True)
     if out_dir is not None:
@@ -165,6 +186,13 @@ def compare(
         write_csv(rows, out / "compare.csv")
         plot_rows(rows, out / "compare.png", accuracy_key)
     return rows
+
+
+def _failed_row(label: str, err: Exception) -> dict[str, Any]:
+    nan = math.nan
+    return {"method": label, "budget": nan, "iterations": 0, "wall_s": nan, "num_evals": 0, "elbo": nan,
+            "mean_err": nan, "cov_err": nan, "moment_err": nan, "swd": nan,
+            "error": f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300]}
 
 
 def _run_stepped(label: str, runner: Any, budgets: Sequence[float], kind: str, ref: tuple,
@@ -178,22 +206,25 @@ def _run_stepped(label: str, runner: Any, budgets: Sequence[float], kind: str, r
         acc = _evaluate(runner.samples(n_eval), ref)
         elbo = runner.elbo(elbo_particles) if elbo_particles > 0 else math.nan
         rows.append({"method": label, "budget": b, "iterations": runner.iterations, "wall_s": wall,
-                     "num_evals": runner.num_evals, "elbo": float(elbo), **acc})
+                     "num_evals": runner.num_evals, "elbo": float(elbo), **acc, "error": ""})
     return rows
 
 
 def _run_nuts(label: str, model: Callable[..., Any], args: tuple, kwargs: dict, site: str,
-              budgets: Sequence[float], kind: str, options: dict, ref: tuple) -> list[dict[str, Any]]:
+              budgets: Sequence[float], kind: str, options: dict, ref: tuple,
+              warmup: bool = True) -> list[dict[str, Any]]:
     sizes = options.pop("budgets", None)
     if sizes is None:
         if kind == "seconds":
             raise ValueError("NUTS in 'seconds' mode needs method_options={'NUTS': {'budgets': [num_samples...]}}")
         sizes = budgets
     rows = []
+    if warmup:
+        nuts_posterior(model, args, kwargs, site, num_samples=5, warmup_steps=5, **options)
     for b in sizes:
         res = nuts_posterior(model, args, kwargs, site, num_samples=int(b), **options)
         rows.append({"method": label, "budget": b, "iterations": int(b), "wall_s": res.wall_s,
-                     "num_evals": res.num_evals, "elbo": math.nan, **_evaluate(res.samples, ref)})
+                     "num_evals": res.num_evals, "elbo": math.nan, **_evaluate(res.samples, ref), "error": ""})
     return rows
 
 
@@ -242,6 +273,6 @@ def time_to_threshold(rows: Sequence[dict[str, Any]], threshold: float,
     """Per method, ``(wall_s, num_evals)`` of the first row with ``key <= threshold`` (None if never)."""
     out: dict[str, tuple[float, int] | None] = {}
     for label in dict.fromkeys(r["method"] for r in rows):
-        hits = [r for r in rows if r["method"] == label and r[key] <= threshold]
+        hits = [r for r in rows if r["method"] == label and not r.get("error") and r[key] <= threshold]
         out[label] = (hits[0]["wall_s"], hits[0]["num_evals"]) if hits else None
     return out

@@ -48,7 +48,7 @@ from torch import Tensor
 
 from .gmm import GMM, GMMTable, log_prob, mixture_moments, sample
 from .rng import task_normal
-from .semtrux import IterationInfo, SemtruxConfig, SemtruxState, run_semtrux
+from .semtrux import IterationInfo, SampleBuffer, SampleHistory, SemtruxConfig, SemtruxState, run_semtrux
 from .target import CallableTarget, PyroModelTarget, SiteInfo, TargetDensity, inspect_site
 
 __all__ = ["GMMGuide", "UpdateResult"]
@@ -69,6 +69,12 @@ class UpdateResult:
         if not self.infos:
             return float("nan")
         return float(torch.stack([i.accepted for i in self.infos]).double().mean())
+
+    @property
+    def num_nonfinite(self) -> Tensor | None:
+        """Per task ``[B]``: fresh samples over all iterations whose target value or gradient was not finite."""
+        counts = [i.num_nonfinite for i in self.infos if i.num_nonfinite is not None]
+        return torch.stack(counts).sum(0) if counts else None
 
 
 class GMMGuide(PyroModule):
@@ -107,6 +113,12 @@ class GMMGuide(PyroModule):
         for name in GMMTable.FIELDS:
             self.register_buffer(name, getattr(self._table, name))
         self.register_buffer("seed", torch.tensor(int(seed), dtype=torch.long))
+        if self.config.reuse_iterations > 0:  # the per-row sample-reuse buffer (SampleHistory), only when used
+            S = self.config.num_components * self.config.samples_per_component
+            empty = SampleHistory.empty(num_tasks, self.config.reuse_iterations, self.config.num_components, S,
+                                        self.config.dim)
+            for name in SampleHistory.FIELDS:
+                self.register_buffer("history_" + name, getattr(empty, name))
         self._info: SiteInfo | None = None
         self._active: Tensor | None = None
         self.reset_from_prior()
@@ -153,9 +165,85 @@ class GMMGuide(PyroModule):
         means = self.init_mean_std * task_normal(int(self.seed), ids, zeros, INIT_STREAM, (K, d))
         chol = math.sqrt(self.init_cov_scale) * torch.eye(d, dtype=torch.float64).expand(len(ids), K, d, d)
         self._table.scatter(ids, GMM(torch.full((len(ids), K), -math.log(K), dtype=torch.float64), means, chol))
+        self._reset_state(ids)
+
+    def _reset_state(self, ids: Tensor) -> None:
         self.stepsize[ids] = self.config.initial_stepsize
         self.last_reward[ids] = float("nan")
         self.step[ids] = 0
+        self.clear_sample_history(ids)
+
+    def set_mixtures(
+        self,
+        log_weights: Tensor | None = None,
+        means: Tensor | None = None,
+        covariances: Tensor | None = None,
+        *,
+        chol: Tensor | None = None,
+        gmm: GMM | None = None,
+        task_ids: Tensor | None = None,
+        reset_state: bool = True,
+    ) -> None:
+        """Start the rows ``task_ids`` (default: all) from given mixtures.
+
+        Give either ``gmm`` (a :class:`GMM` batch) or ``means [B, K, d]`` with ``covariances [B, K, d, d]``
+        or their Cholesky factors ``chol``, and optionally ``log_weights [B, K]`` (normalised here; default
+        uniform). A leading batch dim of 1 is broadcast to all rows. ``reset_state`` resets ε, the previous
+        rewards, the iteration counter and the sample-reuse buffer of those rows as for a fresh guide.
+
+        Raises:
+            ValueError: a shape does not match ``[B, K, d]`` of the guide, a covariance is not positive
+                definite, a weight is negative/not finite, or both or neither of ``covariances``/``chol``.
+        """
+        self._sync_table()
+        ids = torch.arange(self.num_tasks) if task_ids is None else self._table.check_ids(task_ids)
+        B, K, d = len(ids), self.config.num_components, self.config.dim
+        if gmm is not None:
+            if means is not None or covariances is not None or chol is not None or log_weights is not None:
+                raise ValueError("set_mixtures: give either gmm or log_weights/means/covariances (or chol), not both")
+            log_weights, means, chol = gmm.log_weights, gmm.means, gmm.chol
+        if means is None or (covariances is None) == (chol is None):
+            raise ValueError("set_mixtures needs means and exactly one of covariances or chol")
+        means = torch.as_tensor(means, dtype=torch.float64)
+        if means.dim() != 3 or means.shape[1:] != (K, d) or means.shape[0] not in (1, B):
+            raise ValueError(f"means must have shape [B={B}, K={K}, d={d}] (or [1, K, d]), got {list(means.shape)}")
+        means = means.expand(B, K, d)
+        square = covariances if covariances is not None else chol
+        square = torch.as_tensor(square, dtype=torch.float64)
+        name = "covariances" if covariances is not None else "chol"
+        if square.dim() != 4 or square.shape[1:] != (K, d, d) or square.shape[0] not in (1, B):
+            raise ValueError(f"{name} must have shape [B={B}, K={K}, d={d}, d={d}], got {list(square.shape)}")
+        square = square.expand(B, K, d, d)
+        if covariances is not None:
+            L, info = torch.linalg.cholesky_ex(0.5 * (square + square.transpose(-1, -2)))
+            if bool((info != 0).any()):
+                raise ValueError("set_mixtures: covariances must be symmetric positive definite")
+        else:
+            L = torch.tril(square)
+            if not bool((L.diagonal(dim1=-2, dim2=-1) > 0).all()):
+                raise ValueError("set_mixtures: chol must be lower triangular with a positive diagonal")
+        if log_weights is None:
+            log_w = torch.full((B, K), -math.log(K), dtype=torch.float64)
+        else:
+            log_w = torch.as_tensor(log_weights, dtype=torch.float64)
+            if log_w.dim() != 2 or log_w.shape[1] != K or log_w.shape[0] not in (1, B):
+                raise ValueError(f"log_weights must have shape [B={B}, K={K}], got {list(log_w.shape)}")
+            if torch.isnan(log_w).any() or torch.isposinf(log_w).any():
+                raise ValueError("set_mixtures: log_weights must not be NaN or +inf")
+            log_w = torch.log_softmax(log_w.expand(B, K), dim=-1)
+        if not (torch.isfinite(means).all() and torch.isfinite(L).all()):
+            raise ValueError("set_mixtures: means and covariances must be finite")
+        self._table.scatter(ids, GMM(log_w, means, L))
+        if reset_state:
+            self._reset_state(ids)
+
+    def clear_sample_history(self, task_ids: Tensor | None = None) -> None:
+        """Forget the buffered samples of the rows ``task_ids`` (default: all), e.g. after the target changed
+        (θ trained): with ``reuse_iterations > 0`` the buffer otherwise carries over between ``update`` calls."""
+        if self.config.reuse_iterations == 0:
+            return
+        ids = torch.arange(self.num_tasks) if task_ids is None else self._table.check_ids(task_ids)
+        self.history_count[ids] = 0
 
     # ------------------------------------------------------------------ the Pyro guide
     def site_info(self, *args: Any, **kwargs: Any) -> SiteInfo:
@@ -202,6 +290,11 @@ class GMMGuide(PyroModule):
             task_ids: ``LongTensor [B]`` rows of the table, in the order of the model's task plate
                 (default: the selected or all tasks).
             target: instead of the model, a :class:`TargetDensity` or ``fn(z [S, B, d]) -> log p̃ [S, B]``.
+
+        With ``reuse_iterations > 0`` the samples of the last iterations are kept per task row in the
+        guide's state (and ``state_dict``), so ``update(num_iters=1)`` in a loop equals one
+        ``update(num_iters=n)`` call; call :meth:`clear_sample_history` when the target changed.
+        Non-finite target values follow ``config.nonfinite`` (counts per task in ``UpdateResult.infos``).
         """
         self._sync_table()
         ids = self._ids(task_ids)
@@ -215,7 +308,15 @@ class GMMGuide(PyroModule):
         evals0 = target.num_evals
         gmm = self._table.gather(ids)
         state = SemtruxState(self.stepsize[ids].clone(), self.last_reward[ids].clone(), self.step[ids].clone())
-        gmm, state, infos = run_semtrux(gmm, state, target, self.config, num_iters, int(self.seed), ids)
+        reuse = self.config.reuse_iterations
+        history = None
+        if reuse > 0:
+            history = SampleHistory(*(getattr(self, "history_" + n)[ids].clone() for n in SampleHistory.FIELDS))
+        buffer = SampleBuffer(reuse, history)
+        gmm, state, infos = run_semtrux(gmm, state, target, self.config, num_iters, int(self.seed), ids, buffer)
+        if reuse > 0 and buffer.history is not None:
+            for n in SampleHistory.FIELDS:
+                getattr(self, "history_" + n)[ids] = getattr(buffer.history, n)
         self._table.scatter(ids, gmm)
         self.stepsize[ids] = state.stepsize
         self.last_reward[ids] = state.last_reward

@@ -1,9 +1,12 @@
 r"""Gradient-based comparisons through Pyro: ``SVI`` + ``Trace_ELBO`` on the same latent site (SPEC §6).
 
-Guides: ``AutoNormal`` (mean field), ``AutoMultivariateNormal`` (one full-covariance Gaussian over all
-tasks' latents jointly), ``AutoIAFNormal`` (an inverse autoregressive flow over the same joint vector),
-and :class:`GradientGMMGuide`, the same family as ``GMMGuide`` (K full-covariance components per task)
-trained by the reparameterised gradient of the stratified mixture ELBO
+Guides that respect the task plate (one parameter set per task): ``AutoNormal`` (a diagonal Gaussian per
+task), ``TaskMVN`` (:class:`~inference.task_guides.TaskMVNGuide`, a full-covariance Gaussian per task),
+``TaskFlow`` (:class:`~inference.task_guides.TaskFlowGuide`, a planar normalising flow per task) and
+:class:`GradientGMMGuide`; for reference also ``AutoMultivariateNormal`` (one full-covariance Gaussian over
+all tasks' latents jointly) and ``AutoIAFNormal`` (an inverse autoregressive flow over the same joint
+vector), which ignore the factorisation. :class:`GradientGMMGuide` is the same family as ``GMMGuide``
+(K full-covariance components per task) trained by the reparameterised gradient of the stratified mixture ELBO
 
 .. math::
 
@@ -28,18 +31,20 @@ import pyro.poutine as poutine
 import torch
 from pyro.distributions import constraints
 from pyro.distributions.torch_distribution import TorchDistribution
-from pyro.infer import SVI, Trace_ELBO
+from pyro.infer import Trace_ELBO
 from pyro.infer.autoguide import AutoIAFNormal, AutoMultivariateNormal, AutoNormal
 from pyro.nn import PyroModule, PyroParam
+from pyro.poutine.messenger import Messenger
 from torch import Tensor
 
 from .guide import INIT_STREAM
 from .rng import task_normal
 from .target import SiteInfo, inspect_site
+from .task_guides import TaskFlowGuide, TaskMVNGuide
 
 __all__ = ["SVI_GUIDES", "GradientGMMGuide", "SVIRunner", "StratifiedMixture", "sample_guide_site"]
 
-SVI_GUIDES = ("AutoNormal", "AutoMultivariateNormal", "AutoIAFNormal", "GMMGradient")
+SVI_GUIDES = ("AutoNormal", "AutoMultivariateNormal", "AutoIAFNormal", "GMMGradient", "TaskMVN", "TaskFlow")
 COMPONENT_PLATE = "_gmm_components"
 
 
@@ -131,8 +136,49 @@ def sample_guide_site(guide: Callable[..., Any], args: tuple, kwargs: dict, info
     return tr.nodes[info.site]["value"].reshape(n, info.num_tasks, info.dim).double()
 
 
+class _FloorNegInf(Messenger):
+    """Replace a log-density of exactly ``-inf`` at observed / factor sites by ``floor`` (a finite penalty),
+    so a forbidden region gives a finite ELBO and a gradient that pushes weight away from it."""
+
+    def __init__(self, floor: float) -> None:
+        super().__init__()
+        self.floor = floor
+
+    def _pyro_sample(self, msg: dict) -> None:
+        if msg["is_observed"] and not isinstance(msg["fn"], _Floored):
+            msg["fn"] = _Floored(msg["fn"], self.floor)
+
+
+class _Floored(TorchDistribution):
+    arg_constraints: dict = {}
+
+    def __init__(self, base: Any, floor: float) -> None:
+        self.base, self.floor = base, floor
+        super().__init__(base.batch_shape, base.event_shape, validate_args=False)
+
+    @property
+    def support(self) -> Any:
+        return self.base.support
+
+    def sample(self, sample_shape: torch.Size = torch.Size()) -> Tensor:  # noqa: B008
+        return self.base.sample(sample_shape)
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        lp = self.base.log_prob(value)
+        return torch.where(torch.isneginf(lp), torch.full_like(lp, self.floor), lp)
+
+    def expand(self, batch_shape: torch.Size, _instance: Any = None) -> TorchDistribution:
+        return _Floored(self.base.expand(batch_shape), self.floor)
+
+
 class SVIRunner:
-    """One SVI fit of the site, stepped from outside (the comparison times every ``step``)."""
+    """One SVI fit of the site, stepped from outside (the comparison times every ``step``).
+
+    Optimiser: ``ClippedAdam(lr, lrd=lr_decay, clip_norm)`` (``lr_decay`` is the per-step factor on the
+    learning rate). A log-density of ``-inf`` at an observed or factor site (a forbidden region) counts as
+    ``neg_inf_floor``; any gradient entry that is still not finite is zeroed before the step and counted
+    in ``num_nonfinite_steps``, so no parameter ever becomes NaN.
+    """
 
     _count = 0
 
@@ -148,26 +194,37 @@ class SVIRunner:
         num_components: int = 3,
         seed: int = 0,
         guide_kwargs: dict | None = None,
+        lr_decay: float = 1.0,
+        clip_norm: float = 10.0,
+        neg_inf_floor: float = -1e6,
     ) -> None:
         if guide not in SVI_GUIDES:
             raise ValueError(f"unknown SVI guide {guide!r}; choose from {SVI_GUIDES}")
+        if not (lr > 0 and 0 < lr_decay <= 1):
+            raise ValueError(f"need lr > 0 and 0 < lr_decay <= 1, got lr={lr}, lr_decay={lr_decay}")
         self.name, self.args, self.kwargs = guide, tuple(args), dict(kwargs or {})
         self.info = inspect_site(model, self.args, self.kwargs, site)
         self.model = poutine.block(model, hide_types=["param"])
+        floored = _FloorNegInf(neg_inf_floor)(self.model)
         pyro.set_rng_seed(seed)
         SVIRunner._count += 1
         gk = dict(guide_kwargs or {})
+        name = f"{guide}_{SVIRunner._count}"
         if guide == "GMMGradient":
-            name = f"GradientGMMGuide_{SVIRunner._count}"
             _clear_param_store(name)
             self.guide: Any = GradientGMMGuide(self.info, num_components, seed, name=name)
             K = num_components
 
             def stratified_model(*a: Any, **k: Any) -> Any:
                 with poutine.scale(scale=self.guide.weights_kb()), pyro.plate(COMPONENT_PLATE, K, dim=-2):
-                    return self.model(*a, **k)
+                    return floored(*a, **k)
 
             train_model, self.evals_per_step = stratified_model, K * num_particles * self.info.num_tasks
+        elif guide in ("TaskMVN", "TaskFlow"):
+            _clear_param_store(name)
+            cls_task = TaskMVNGuide if guide == "TaskMVN" else TaskFlowGuide
+            self.guide = cls_task(self.info, name=name, **gk)
+            train_model, self.evals_per_step = floored, num_particles * self.info.num_tasks
         else:
             cls = {"AutoNormal": AutoNormal, "AutoMultivariateNormal": AutoMultivariateNormal}.get(guide, AutoIAFNormal)
             _clear_param_store(cls.__name__ + ".")
@@ -179,16 +236,30 @@ class SVIRunner:
                     self.guide(*self.args, **self.kwargs)
             finally:
                 torch.set_default_dtype(previous)
-            train_model, self.evals_per_step = self.model, num_particles * self.info.num_tasks
-        elbo = Trace_ELBO(num_particles=num_particles, vectorize_particles=num_particles > 1,
-                          max_plate_nesting=self.info.max_plate_nesting + (guide == "GMMGradient"))
-        self.svi = SVI(train_model, self.guide, pyro.optim.Adam({"lr": lr}), elbo)
+            train_model, self.evals_per_step = floored, num_particles * self.info.num_tasks
+        self.train_model = train_model
+        self.loss_fn = Trace_ELBO(num_particles=num_particles, vectorize_particles=num_particles > 1,
+                                  max_plate_nesting=self.info.max_plate_nesting + (guide == "GMMGradient"))
+        self.optim = pyro.optim.ClippedAdam({"lr": lr, "lrd": lr_decay, "clip_norm": clip_norm})
         self.num_evals = 0
         self.iterations = 0
+        self.num_nonfinite_steps = 0
         self.last_loss = math.nan
 
     def step(self) -> None:
-        self.last_loss = self.svi.step(*self.args, **self.kwargs)
+        """One ELBO gradient step (as ``pyro.infer.SVI.step``, with non-finite gradient entries zeroed)."""
+        with poutine.trace(param_only=True) as capture:
+            loss = self.loss_fn.loss_and_grads(self.train_model, self.guide, *self.args, **self.kwargs)
+        params = {site["value"].unconstrained() for site in capture.trace.nodes.values()}
+        bad = False
+        for p in params:
+            if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
+                bad = True
+                p.grad = torch.nan_to_num(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
+        self.num_nonfinite_steps += int(bad)
+        self.optim(params)
+        pyro.infer.util.zero_grads(params)
+        self.last_loss = float(loss)
         self.num_evals += self.evals_per_step
         self.iterations += 1
 

@@ -120,6 +120,12 @@ def reduce_to_samples_tasks(log_prob: Tensor, S: int, B: int, sample_dim: int = 
     return lp.expand(S, B)
 
 
+def _is_invalid_value_error(err: Exception) -> bool:
+    """Pyro/torch argument validation found NaN or out-of-support values (not a shape problem)."""
+    msg = str(err)
+    return "invalid values" in msg or "nan" in msg.split("\n")[0].lower().split()
+
+
 class CallableTarget:
     """Wrap ``fn(z [S, B, d]) -> log p̃ [S, B]``; ``dtype`` is the dtype ``fn`` computes in."""
 
@@ -171,6 +177,14 @@ class PyroModelTarget(CallableTarget):
                 tr = poutine.trace(conditioned).get_trace(*self.args, **self.kwargs)
             tr.compute_log_prob()
         except (ValueError, RuntimeError) as err:
+            if _is_invalid_value_error(err):
+                raise ValueError(
+                    f"the model returned NaN (or another invalid value) while site {self.site!r} was conditioned "
+                    f"on z of shape {list(z.shape)} [samples, tasks, d]: {str(err).splitlines()[0]} -- this is the "
+                    "model's own output at these z (e.g. pyro.factor of NaN, log of a negative number), not a "
+                    "task-plate mismatch; return -inf for a forbidden region instead (SemtruxConfig.nonfinite "
+                    "decides how SEMTRUX treats it)"
+                ) from err
             raise ValueError(
                 f"evaluating the model with site {self.site!r} conditioned on z of shape {list(z.shape)} "
                 f"[samples, tasks, d] failed; check that task_ids match the model's task plate: {err}"

@@ -5,6 +5,11 @@ r"""Small Pyro models with known posteriors, for tests, the benchmark and the RE
   evidence :math:`y_b\sim\mathcal N(0, A_bA_b^\top+\sigma^2 I)`. A task with ``mask[b] = False`` has no
   context, so its posterior is the prior. ``spectrum`` prescribes the posterior precision eigenvalues
   (peaked / ill-conditioned cases).
+* :func:`make_banana` — :math:`y^{b}_b\sim\mathcal N(z_{b2} + \beta z_{b1}^2, \sigma_b^2)` plus
+  linear-Gaussian observations of :math:`z_{b,3:d}`: a curved (banana-shaped) unimodal posterior over
+  :math:`(z_1, z_2)`, exact by a 1-D grid over :math:`z_1` (marginal
+  :math:`p(z_1)\propto\mathcal N(z_1;0,1)\,\mathcal N(y^b; \beta z_1^2, 1+\sigma_b^2)`) and the Gaussian
+  :math:`z_2\mid z_1`.
 * :func:`make_bimodal` — :math:`y^{sq}_b\sim\mathcal N(z_{b1}^2, \sigma_{sq}^2)` plus linear-Gaussian
   observations of :math:`z_{b,2:d}`; the posterior factorises into a symmetric bimodal marginal of
   :math:`z_1` (computed on a grid) and a Gaussian over the rest.
@@ -24,7 +29,10 @@ import pyro.poutine as poutine
 import torch
 from torch import Tensor
 
-__all__ = ["ToyProblem", "bimodal_model", "linear_gaussian_model", "make_bimodal", "make_linear_gaussian"]
+__all__ = [
+    "ToyProblem", "banana_model", "bimodal_model", "linear_gaussian_model", "make_banana", "make_bimodal",
+    "make_linear_gaussian",
+]
 
 
 def linear_gaussian_model(A: Tensor, y: Tensor, sigma: float, mask: Tensor | None = None) -> Tensor:
@@ -45,6 +53,17 @@ def bimodal_model(y_sq: Tensor, A: Tensor, y_lin: Tensor, sigma_sq: float, sigma
         z = pyro.sample("z", dist.Normal(A.new_zeros(d1 + 1), 1.0).to_event(1))
         pyro.sample("y_sq", dist.Normal(z[..., 0] ** 2, sigma_sq), obs=y_sq)
         mean = (A @ z[..., 1:].unsqueeze(-1)).squeeze(-1)
+        pyro.sample("y_lin", dist.Normal(mean, sigma_lin).to_event(1), obs=y_lin)
+    return z
+
+
+def banana_model(y_b: Tensor, A: Tensor, y_lin: Tensor, beta: float, sigma_b: float, sigma_lin: float) -> Tensor:
+    """``z ~ N(0, I)``, ``y_b ~ N(z_2 + β z_1², σ_b²)``, ``y_lin ~ N(A z_{3:}, σ_lin² I)``."""
+    B, _, d2 = A.shape
+    with pyro.plate("tasks", B, dim=-1):
+        z = pyro.sample("z", dist.Normal(A.new_zeros(d2 + 2), 1.0).to_event(1))
+        pyro.sample("y_b", dist.Normal(z[..., 1] + beta * z[..., 0] ** 2, sigma_b), obs=y_b)
+        mean = (A @ z[..., 2:].unsqueeze(-1)).squeeze(-1)
         pyro.sample("y_lin", dist.Normal(mean, sigma_lin).to_event(1), obs=y_lin)
     return z
 
@@ -161,3 +180,54 @@ def make_bimodal(
 
     args = (y1.to(dtype), A.to(dtype), y_lin.to(dtype), sigma_sq, sigma_lin)
     return ToyProblem(bimodal_model, args, mean, cov, sampler, None)
+
+
+def make_banana(
+    num_tasks: int = 16,
+    dim: int = 8,
+    beta: float = 1.0,
+    sigma_b: float = 0.3,
+    sigma_lin: float = 0.5,
+    seed: int = 0,
+    dtype: torch.dtype = torch.float64,
+    grid_size: int = 20001,
+) -> ToyProblem:
+    """Banana problem: ``y_b`` uniform in [-1, 0.3] (a unimodal crescent over (z_1, z_2)); the rest linear-Gaussian."""
+    if dim < 3:
+        raise ValueError(f"make_banana needs dim >= 3, got {dim}")
+    g = torch.Generator().manual_seed(seed)
+    B, d2 = num_tasks, dim - 2
+    A = torch.randn(B, d2, d2, dtype=torch.float64, generator=g) / math.sqrt(d2)
+    z_true = torch.randn(B, d2, dtype=torch.float64, generator=g)
+    y_lin = (A @ z_true.unsqueeze(-1)).squeeze(-1) + sigma_lin * torch.randn(B, d2, dtype=torch.float64, generator=g)
+    y_b = -1.0 + 1.3 * torch.rand(B, dtype=torch.float64, generator=g)
+    mean_r, cov_r, _ = _gaussian_posterior(A, y_lin, sigma_lin, torch.ones(B, dtype=torch.bool))
+    grid = torch.linspace(-6, 6, grid_size, dtype=torch.float64)
+    s2 = sigma_b**2
+    logp1 = -0.5 * grid**2 - 0.5 * (y_b[:, None] - beta * grid**2) ** 2 / (1 + s2)  # [B, G]
+    p1 = torch.softmax(logp1, dim=-1)
+    var2 = s2 / (1 + s2)  # z_2 | z_1 ~ N((y_b - β z_1²) / (1 + σ²), σ² / (1 + σ²))
+    m2 = (y_b[:, None] - beta * grid**2) / (1 + s2)  # [B, G]
+    e1, e2 = (p1 * grid).sum(-1), (p1 * m2).sum(-1)
+    v1 = (p1 * grid**2).sum(-1) - e1**2
+    v2 = (p1 * m2**2).sum(-1) + var2 - e2**2
+    c12 = (p1 * grid * m2).sum(-1) - e1 * e2
+    mean = torch.cat([torch.stack([e1, e2], -1), mean_r], dim=-1)
+    cov = torch.zeros(B, dim, dim, dtype=torch.float64)
+    cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1], cov[:, 1, 0] = v1, v2, c12, c12
+    cov[:, 2:, 2:] = cov_r
+    cdf = torch.cumsum(p1, dim=-1)
+    rest = _gaussian_sampler(mean_r, cov_r)
+
+    def sampler(n: int, seed: int) -> Tensor:
+        gen = torch.Generator().manual_seed(seed)
+        u = torch.rand(B, n, dtype=torch.float64, generator=gen)
+        idx = torch.searchsorted(cdf, u).clamp(max=grid_size - 1)
+        jitter = (torch.rand(B, n, dtype=torch.float64, generator=gen) - 0.5) * (grid[1] - grid[0])
+        z1 = grid[idx] + jitter  # [B, n]
+        z2 = (y_b[:, None] - beta * z1**2) / (1 + s2) + math.sqrt(var2) * torch.randn(
+            B, n, dtype=torch.float64, generator=gen)
+        return torch.cat([torch.stack([z1, z2], -1).transpose(0, 1), rest(n, seed + 1)], dim=-1)
+
+    args = (y_b.to(dtype), A.to(dtype), y_lin.to(dtype), beta, sigma_b, sigma_lin)
+    return ToyProblem(banana_model, args, mean, cov, sampler, None)
