@@ -1,16 +1,28 @@
-"""Benchmark: what posterior accuracy costs in time — SEMTRUX vs Pyro SVI guides vs NUTS (SPEC §6).
+"""Benchmark: what posterior accuracy costs in time — SEMTRUX vs per-task Pyro SVI guides vs NUTS (SPEC §6).
 
-(a) linear-Gaussian model, d = 8, 64 tasks (exact posterior): every method runs through
-    ``inference.compare`` with the same accuracy metric (``moment_err``: whitened mean error + whitened
-    covariance error, from the same number of posterior samples per task) and the same threshold; SVI
-    learning rates are tuned over a grid (best time to threshold per guide is reported).
-(b) bimodal nonlinear model (``y ~ N(z_1², σ²)`` plus linear observations of the other dims): reports,
-    per method, the fraction of tasks where both modes of z_1 hold ≥ 20 % of the mass, and the
-    sliced-Wasserstein distance to exact samples.
+Three problems, each with an exact reference posterior, 8-dimensional latent per task:
 
-All methods run single-threaded in this process (``torch.set_num_threads(1)``), so wall times are
-comparable within one run. Writes CSV + PNG per problem to ``--out``. The last line is
-``semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z`` for problem (a) (``inf`` = not reached).
+(a) linear-Gaussian, 64 tasks — threshold ``moment_err`` (whitened mean + covariance error);
+(b) bimodal (``y ~ N(z_1², σ²)`` plus linear observations of the rest), 16 tasks — threshold on the
+    sliced Wasserstein distance ``swd`` to exact samples (a one-mode fit cannot reach it);
+(c) banana (``y ~ N(z_2 + z_1², σ²)`` plus linear observations), 16 tasks — threshold on ``swd``.
+
+Methods: SEMTRUX (``GMMGuide``, K = 3, default settings) and four SVI guides that respect the task plate
+(one parameter set per task): ``AutoNormal`` (diagonal Gaussian), ``TaskMVN`` (full-covariance Gaussian),
+``TaskFlow`` (planar normalising flow), ``GMMGradient`` (K = 3 mixture by gradient), all with
+``ClippedAdam`` (16 vectorised ELBO particles; 6 per component for the mixture), and NUTS.
+
+Fairness: every guide's learning rate and per-step decay are chosen on a grid on a separate *tuning*
+problem (the same kind of problem with another seed), by the fewest steps to the threshold (ties and
+misses by the lowest error); all methods get a warm-up call before timing; the evaluation budgets are
+geometric grids with the same ratio (1.15) for SEMTRUX iterations and SVI steps, each method stops
+at the first evaluation that meets the threshold; NUTS keeps enough samples for the threshold (its
+sampling error at 500 samples is well below it). Only training time counts (not the evaluations). All
+methods run single-threaded in this process, SEMTRUX and SVI side by side in the same run.
+
+Prints one line per problem ``problem=NAME semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z``
+and, last, the line for (a) ``semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z``
+(``inf`` = not reached within the budgets). CSV + PNG per problem in ``--out``.
 
 Usage: ``python benchmarks/bench_inference.py [--quick] [--out runs/bench_inference]``
 """
@@ -18,56 +30,116 @@ Usage: ``python benchmarks/bench_inference.py [--quick] [--out runs/bench_infere
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from inference.compare import compare, plot_rows, time_to_threshold, write_csv
-from inference.toy_models import make_bimodal, make_linear_gaussian
+from inference.toy_models import ToyProblem, make_banana, make_bimodal, make_linear_gaussian
 
-SVI = ("AutoNormal", "AutoMultivariateNormal", "AutoIAFNormal", "GMMGradient")
+SVI = ("AutoNormal", "TaskMVN", "TaskFlow", "GMMGradient")
+PARTICLES = {"AutoNormal": 16, "TaskMVN": 16, "TaskFlow": 16, "GMMGradient": 6}
 
 
-def run_linear_gaussian(quick: bool, out: Path, threshold: float) -> dict[str, tuple[float, int] | None]:
-    prob = make_linear_gaussian(num_tasks=64, dim=8, num_obs=8, sigma=0.5, seed=0)
-    n_eval = 1000 if quick else 2000
-    semtrux_budgets = [5, 10, 12, 15, 20, 30] if quick else [2, 4, 6, 8, 10, 12, 15, 20, 25, 30, 40, 60]
-    if quick:
-        # --quick keeps every guide in the run but spends its budget on the guide that reaches the
-        # threshold in the full run (GMMGradient at lr 0.005), so the quick line has a finite ratio too.
-        svi_budgets = {"AutoNormal": [200], "AutoMultivariateNormal": [200], "AutoIAFNormal": [50],
-                       "GMMGradient": [400, 800, 1200, 1600, 2000, 2400]}
-        lrs = {"AutoNormal": [0.02], "AutoMultivariateNormal": [0.02], "AutoIAFNormal": [0.001],
-               "GMMGradient": [0.005]}
-    else:
-        full = [25, 50, 100, 200, 400, 800, 1600, 3200]
-        svi_budgets = {g: full for g in SVI}
-        svi_budgets["AutoIAFNormal"] = [25, 50, 100, 200, 400, 800]
-        lrs = {g: [0.005, 0.01, 0.02, 0.05] for g in SVI}
-        lrs["AutoIAFNormal"] = [0.0005, 0.001, 0.005]
-    rows = compare(prob.model, prob.args, methods=["SEMTRUX", "SEMTRUX_FIXED"], budgets=semtrux_budgets,
-                   reference=prob, num_eval_samples=n_eval, elbo_particles=0,
-                   method_options={"SEMTRUX_FIXED": {"initial_stepsize": 0.1}})
+def geometric(lo: float, hi: float, ratio: float = 1.15) -> list[int]:
+    """Integer budgets lo, lo·r, lo·r², ... ≤ hi (distinct)."""
+    out, x = [], float(lo)
+    while x <= hi:
+        if not out or round(x) > out[-1]:
+            out.append(round(x))
+        x *= ratio
+    return out
+
+
+def problems(quick: bool) -> dict[str, dict[str, Any]]:
+    """Evaluation and tuning problems, threshold key and value per problem."""
+    return {
+        "linear_gaussian": {
+            "eval": make_linear_gaussian(num_tasks=64, dim=8, num_obs=8, sigma=0.5, seed=0),
+            "tune": make_linear_gaussian(num_tasks=16, dim=8, num_obs=8, sigma=0.5, seed=100),
+            "key": "moment_err", "threshold": 0.35},
+        "bimodal": {
+            "eval": make_bimodal(num_tasks=16, dim=8, sigma_sq=0.3, y_sq=1.0, seed=0),
+            "tune": None, "key": "swd", "threshold": 0.15},
+        "banana": {
+            "eval": make_banana(num_tasks=16, dim=8, seed=0),
+            "tune": make_banana(num_tasks=16, dim=8, seed=100),
+            "key": "swd", "threshold": 0.12},
+    }
+
+
+def tune(prob: ToyProblem, key: str, threshold: float, quick: bool, n_eval: int) -> dict[str, dict]:
+    """Per guide, the (lr, decay) with the fewest steps to the threshold on the tuning problem."""
+    lrs = [0.03, 0.1] if quick else [0.01, 0.03, 0.1, 0.3]
+    decays = [1.0, 0.995] if quick else [1.0, 0.998, 0.995]
+    budgets = geometric(25, 400 if quick else 1200, 1.3)
+    best: dict[str, dict] = {}
     for guide in SVI:
-        labels = [f"{guide}@lr={lr:g}" for lr in lrs[guide]]
-        opts = {lab: {"lr": lr, "num_particles": 4} for lab, lr in zip(labels, lrs[guide], strict=True)}
-        rows += compare(prob.model, prob.args, methods=labels, budgets=svi_budgets[guide], reference=prob,
-                        num_eval_samples=n_eval, elbo_particles=0, method_options=opts)
-    nuts_budgets = [40] if quick else [100, 300, 600]
+        grid = [(lr / (3 if guide == "TaskFlow" else 1), dec) for lr, dec in itertools.product(lrs, decays)]
+        labels = [f"{guide}@lr={lr:g},decay={dec:g}" for lr, dec in grid]
+        opts = {lab: {"lr": lr, "lr_decay": dec, "num_particles": PARTICLES[guide]}
+                for lab, (lr, dec) in zip(labels, grid, strict=True)}
+        rows = compare(prob.model, prob.args, methods=labels, budgets=budgets, reference=prob, num_eval_samples=n_eval,
+                       elbo_particles=0, method_options=opts, warmup=False,
+                       stop_when=lambda r: r[key] <= threshold)
+
+        def score(label: str, rows: list[dict] = rows) -> tuple[float, float]:
+            mine = [r for r in rows if r["method"] == label and not r["error"]]
+            if not mine:
+                return (math.inf, math.inf)
+            hit = [r["iterations"] for r in mine if r[key] <= threshold]
+            return (hit[0] if hit else math.inf, min(r[key] for r in mine))
+
+        chosen = min(labels, key=score)
+        best[guide] = opts[chosen]
+        print(f"  tuned {guide:>12s}: lr={opts[chosen]['lr']:g} decay={opts[chosen]['lr_decay']:g} "
+              f"(steps to threshold on the tuning problem: {score(chosen)[0]}, best {key}={score(chosen)[1]:.3f})",
+              flush=True)
+    return best
+
+
+def run_problem(name: str, spec: dict, tuned: dict[str, dict], quick: bool, out: Path, n_eval: int,
+                extra: Any = None) -> dict[str, float | str]:
+    prob, key, threshold = spec["eval"], spec["key"], spec["threshold"]
+    stop = (lambda r: r[key] <= threshold)  # noqa: E731
+    sem_budgets = geometric(2, 60 if quick else 200)
+    svi_budgets = geometric(20, 1500 if quick else 4000)
+    rows = compare(prob.model, prob.args, methods=["SEMTRUX"], budgets=sem_budgets, reference=prob,
+                   num_eval_samples=n_eval, elbo_particles=0, stop_when=stop, extra_metrics=extra)
+    for guide in SVI:
+        rows += compare(prob.model, prob.args, methods=[guide], budgets=svi_budgets, reference=prob,
+                        num_eval_samples=n_eval, elbo_particles=0, method_options={guide: tuned[guide]},
+                        stop_when=stop, extra_metrics=extra)
+    nuts_budgets = [500] if quick else [250, 500, 1000]
     rows += compare(prob.model, prob.args, methods=["NUTS"], budgets=nuts_budgets, reference=prob,
-                    num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}})
-    write_csv(rows, out / "linear_gaussian.csv")
-    plot_rows(rows, out / "linear_gaussian.png", "moment_err", threshold,
-              "(a) linear-Gaussian, d=8, 64 tasks: moment error vs time")
-    hits = time_to_threshold(rows, threshold, "moment_err")
-    print(f"(a) linear-Gaussian d=8, 64 tasks; threshold moment_err <= {threshold}")
+                    num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}},
+                    extra_metrics=extra)
+    write_csv(rows, out / f"{name}.csv")
+    plot_rows(rows, out / f"{name}.png", key, threshold, f"{name}: {key} vs training time")
+    hits = time_to_threshold(rows, threshold, key)
+    print(f"({name}) {prob.mean.shape[0]} tasks, d={prob.mean.shape[1]}; threshold {key} <= {threshold}")
     for label, hit in hits.items():
-        best = min(r["moment_err"] for r in rows if r["method"] == label)
+        mine = [r for r in rows if r["method"] == label]
+        if mine and mine[-1]["error"]:
+            print(f"  {label:>12s}  FAILED: {mine[-1]['error']}")
+            continue
+        best = min(r[key] for r in mine)
         msg = f"wall={hit[0]:8.3f}s evals={hit[1]:>10d}" if hit else "not reached" + " " * 19
-        print(f"  {label:>30s}  {msg}  best moment_err={best:.3f}")
-    return hits
+        last = mine[-1]
+        more = "".join(f" {k}={last[k]:.3f}" for k in ("both_modes", "min_mode_mass") if k in last)
+        print(f"  {label:>12s}  {msg}  best {key}={best:.3f} after {last['iterations']} steps{more}")
+    sem = hits.get("SEMTRUX")
+    svi = [(hits[g][0], g) for g in SVI if hits.get(g)]
+    best_svi_s, best_svi = min(svi) if svi else (math.inf, "none")
+    semtrux_s = sem[0] if sem else math.inf
+    nuts_s = hits["NUTS"][0] if hits.get("NUTS") else math.inf
+    speedup = best_svi_s / semtrux_s if math.isfinite(semtrux_s) else math.nan
+    return {"semtrux_s": semtrux_s, "best_svi_s": best_svi_s, "best_svi": best_svi, "speedup": speedup,
+            "nuts_s": nuts_s}
 
 
 def mode_metrics(z: torch.Tensor) -> dict[str, float]:
@@ -76,53 +148,40 @@ def mode_metrics(z: torch.Tensor) -> dict[str, float]:
             "min_mode_mass": float(torch.minimum(pos, 1 - pos).mean())}
 
 
-def run_bimodal(quick: bool, out: Path) -> None:
-    prob = make_bimodal(num_tasks=16, dim=8, sigma_sq=0.3, y_sq=1.0, seed=0)
-    n_eval = 1000 if quick else 2000
-    budgets_it = [20, 40] if quick else [10, 30, 60, 120, 200]
-    rows = compare(prob.model, prob.args, methods=["SEMTRUX"], budgets=budgets_it, reference=prob,
-                   num_eval_samples=n_eval, elbo_particles=0, extra_metrics=mode_metrics)
-    opts = {g: {"lr": 0.02, "num_particles": 4} for g in SVI}
-    opts["AutoIAFNormal"]["lr"] = 0.001
-    for guide in SVI:
-        budgets = ([100, 300] if quick else [200, 800, 2000]) if guide != "AutoIAFNormal" else \
-            ([100] if quick else [200, 800])
-        rows += compare(prob.model, prob.args, methods=[guide], budgets=budgets, reference=prob,
-                        num_eval_samples=n_eval, elbo_particles=0, extra_metrics=mode_metrics,
-                        method_options=opts)
-    write_csv(rows, out / "bimodal.csv")
-    plot_rows(rows, out / "bimodal.png", "swd", None, "(b) bimodal: sliced W2 vs time")
-    print("(b) bimodal z_1 (y = z_1^2 + noise), 16 tasks: final row per method")
-    for label in dict.fromkeys(r["method"] for r in rows):
-        r = [x for x in rows if x["method"] == label][-1]
-        print(f"  {label:>30s}  wall={r['wall_s']:8.3f}s swd={r['swd']:.3f} tasks with both modes="
-              f"{r['both_modes']:.2f} mean minority-mode mass={r['min_mode_mass']:.3f}")
+def fmt(r: dict) -> str:
+    return (f"semtrux_s={r['semtrux_s']:.3f} best_svi_s={r['best_svi_s']:.3f} best_svi={r['best_svi']} "
+            f"speedup={r['speedup']:.1f} nuts_s={r['nuts_s']:.3f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="small budgets (< 60 s)")
+    parser.add_argument("--quick", action="store_true", help="smaller tuning grid and budgets")
     parser.add_argument("--out", default="runs/bench_inference")
-    parser.add_argument("--threshold", type=float, default=0.35, help="moment_err threshold for (a)")
+    parser.add_argument("--only", default=None, help="comma-separated problems (default: all)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    hits = run_linear_gaussian(args.quick, out, args.threshold)
-    run_bimodal(args.quick, out)
+    n_eval = 1000 if args.quick else 2000
+    specs = problems(args.quick)
+    names = list(specs) if args.only is None else args.only.split(",")
+    tuned: dict[str, dict[str, dict]] = {}
+    for name in names:
+        spec = specs[name]
+        if spec["tune"] is not None:
+            print(f"tuning on the {name} tuning problem (seed 100, not the evaluation tasks)", flush=True)
+            tuned[name] = tune(spec["tune"], spec["key"], spec["threshold"], args.quick, min(n_eval, 1000))
+    results = {}
+    for name in names:
+        # the bimodal problem has no tuning twin: it uses the linear-Gaussian tuning (a Gaussian-family setting)
+        t = tuned.get(name) or tuned.get("linear_gaussian") or next(iter(tuned.values()))
+        results[name] = run_problem(name, specs[name], t, args.quick, out, n_eval,
+                                    mode_metrics if name == "bimodal" else None)
     print(f"total benchmark time {time.perf_counter() - t0:.1f}s; CSV and PNG in {out}")
-
-    def secs(label_prefix: str) -> tuple[float, str]:
-        cands = [(h[0], lab) for lab, h in hits.items() if lab.split("@")[0] == label_prefix and h]
-        return min(cands) if cands else (math.inf, label_prefix)
-
-    semtrux_s = secs("SEMTRUX")[0]
-    best_svi_s, best_svi = min(secs(g) for g in SVI)
-    nuts_s = secs("NUTS")[0]
-    speedup = best_svi_s / semtrux_s if math.isfinite(semtrux_s) else math.nan
-    print(f"semtrux_s={semtrux_s:.3f} best_svi_s={best_svi_s:.3f} best_svi={best_svi.split('@')[0]} "
-          f"speedup={speedup:.1f} nuts_s={nuts_s:.3f}")
+    for name, r in results.items():
+        print(f"problem={name} {fmt(r)}")
+    print(fmt(results.get("linear_gaussian", next(iter(results.values())))))
 
 
 if __name__ == "__main__":

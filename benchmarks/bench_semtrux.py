@@ -82,7 +82,7 @@ def main() -> None:
 
     iter_times: dict[str, list[float]] = {k: [] for k in configs}
     stage_times: dict[str, dict[str, list[float]]] = {k: {} for k in configs}
-    for name, cfg in configs.items():  # warm-up
+    for cfg in configs.values():  # warm-up
         stages(gmm, state, target, cfg, ids)
     for _ in range(repeats):
         for name, cfg in configs.items():

@@ -27,7 +27,8 @@ which log p̃ and its gradient were computed), elbo (per task, NaN for NUTS), th
 :func:`~inference.metrics.posterior_accuracy` fields and ``error`` (empty; for a method that raised, one
 row with the exception and NaN metrics, unless ``record_failures=False``). With ``warmup=True`` every
 method first runs two steps (NUTS: a 5-sample chain) on a throwaway instance, so the timed run does not
-pay for one-off set-up. Saved as ``compare.csv`` and ``compare.png``
+pay for one-off set-up. ``stop_when(row)`` ends a stepped method's run at the first row it accepts (e.g.
+an accuracy threshold reached), so later budgets are not spent. Saved as ``compare.csv`` and ``compare.png``
 (``accuracy_key`` against wall time, log-log) in ``out_dir``. ``extra_metrics(samples [n, B, d])``
 adds columns (e.g. the mass of each mode of a bimodal posterior).
 """
@@ -136,6 +137,7 @@ def compare(
     verbose: bool = False,
     warmup: bool = True,
     record_failures: bool = True,
+    stop_when: Callable[[dict[str, Any]], bool] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every method with the budgets and return (and save) the table of rows; see the module docstring."""
     if budget_kind not in ("iterations", "seconds"):
@@ -167,7 +169,8 @@ def compare(
                     throwaway = make()
                     for _ in range(2):
                         throwaway.step()
-                new_rows = _run_stepped(label, make(), budgets, budget_kind, ref, num_eval_samples, elbo_particles)
+                new_rows = _run_stepped(label, make(), budgets, budget_kind, ref, num_eval_samples, elbo_particles,
+                                        stop_when)
         except Exception as err:  # noqa: BLE001 -- a failing method is a result (a failed row), not an abort
             if not record_failures:
                 raise
@@ -196,7 +199,8 @@ def _failed_row(label: str, err: Exception) -> dict[str, Any]:
 
 
 def _run_stepped(label: str, runner: Any, budgets: Sequence[float], kind: str, ref: tuple,
-                 n_eval: int, elbo_particles: int) -> list[dict[str, Any]]:
+                 n_eval: int, elbo_particles: int,
+                 stop_when: Callable[[dict[str, Any]], bool] | None = None) -> list[dict[str, Any]]:
     rows, wall = [], 0.0
     for b in budgets:
         while (runner.iterations < b) if kind == "iterations" else (wall < b):
@@ -207,6 +211,8 @@ def _run_stepped(label: str, runner: Any, budgets: Sequence[float], kind: str, r
         elbo = runner.elbo(elbo_particles) if elbo_particles > 0 else math.nan
         rows.append({"method": label, "budget": b, "iterations": runner.iterations, "wall_s": wall,
                      "num_evals": runner.num_evals, "elbo": float(elbo), **acc, "error": ""})
+        if stop_when is not None and stop_when(rows[-1]):
+            break
     return rows
 
 
