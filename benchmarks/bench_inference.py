@@ -22,7 +22,8 @@ methods run single-threaded in this process, SEMTRUX and SVI side by side in the
 
 Prints one line per problem ``problem=NAME semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z``
 and, last, the line for (a) ``semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z``
-(``inf`` = not reached within the budgets). CSV + PNG per problem in ``--out``.
+(``inf`` = not reached within the budgets, or not run: ``--quick`` runs NUTS on (a) only). CSV + PNG per
+problem in ``--out``. ``--quick`` uses a 2-point learning-rate grid (decay 0.995) and shorter budgets.
 
 Usage: ``python benchmarks/bench_inference.py [--quick] [--out runs/bench_inference]``
 """
@@ -64,19 +65,19 @@ def problems(quick: bool) -> dict[str, dict[str, Any]]:
             "key": "moment_err", "threshold": 0.35},
         "bimodal": {
             "eval": make_bimodal(num_tasks=16, dim=8, sigma_sq=0.3, y_sq=1.0, seed=0),
-            "tune": None, "key": "swd", "threshold": 0.15},
+            "tune": None, "key": "swd", "threshold": 0.10},
         "banana": {
             "eval": make_banana(num_tasks=16, dim=8, seed=0),
             "tune": make_banana(num_tasks=16, dim=8, seed=100),
-            "key": "swd", "threshold": 0.12},
+            "key": "swd", "threshold": 0.10},
     }
 
 
 def tune(prob: ToyProblem, key: str, threshold: float, quick: bool, n_eval: int) -> dict[str, dict]:
     """Per guide, the (lr, decay) with the fewest steps to the threshold on the tuning problem."""
     lrs = [0.03, 0.1] if quick else [0.01, 0.03, 0.1, 0.3]
-    decays = [1.0, 0.995] if quick else [1.0, 0.998, 0.995]
-    budgets = geometric(25, 400 if quick else 1200, 1.3)
+    decays = [0.995] if quick else [1.0, 0.995]
+    budgets = geometric(25, 400 if quick else 800, 1.3)
     best: dict[str, dict] = {}
     for guide in SVI:
         grid = [(lr / (3 if guide == "TaskFlow" else 1), dec) for lr, dec in itertools.product(lrs, decays)]
@@ -107,17 +108,18 @@ def run_problem(name: str, spec: dict, tuned: dict[str, dict], quick: bool, out:
     prob, key, threshold = spec["eval"], spec["key"], spec["threshold"]
     stop = (lambda r: r[key] <= threshold)  # noqa: E731
     sem_budgets = geometric(2, 60 if quick else 200)
-    svi_budgets = geometric(20, 1500 if quick else 4000)
+    svi_budgets = geometric(20, 1500 if quick else 3000)
     rows = compare(prob.model, prob.args, methods=["SEMTRUX"], budgets=sem_budgets, reference=prob,
                    num_eval_samples=n_eval, elbo_particles=0, stop_when=stop, extra_metrics=extra)
     for guide in SVI:
         rows += compare(prob.model, prob.args, methods=[guide], budgets=svi_budgets, reference=prob,
                         num_eval_samples=n_eval, elbo_particles=0, method_options={guide: tuned[guide]},
                         stop_when=stop, extra_metrics=extra)
-    nuts_budgets = [500] if quick else [250, 500, 1000]
-    rows += compare(prob.model, prob.args, methods=["NUTS"], budgets=nuts_budgets, reference=prob,
-                    num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}},
-                    extra_metrics=extra)
+    nuts_budgets = ([500] if quick else [300, 600]) if name == "linear_gaussian" else ([] if quick else [500])
+    if nuts_budgets:
+        rows += compare(prob.model, prob.args, methods=["NUTS"], budgets=nuts_budgets, reference=prob,
+                        num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}},
+                        extra_metrics=extra)
     write_csv(rows, out / f"{name}.csv")
     plot_rows(rows, out / f"{name}.png", key, threshold, f"{name}: {key} vs training time")
     hits = time_to_threshold(rows, threshold, key)
@@ -155,7 +157,7 @@ def fmt(r: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="smaller tuning grid and budgets")
+    parser.add_argument("--quick", action="store_true", help="smaller tuning grid and budgets (~5 min loaded)")
     parser.add_argument("--out", default="runs/bench_inference")
     parser.add_argument("--only", default=None, help="comma-separated problems (default: all)")
     args = parser.parse_args()

@@ -89,7 +89,8 @@ def test_sample_reuse_buffer_is_kept_per_row_across_update_calls(problem):
     torch.testing.assert_close(restored.means, looped.means, rtol=0, atol=0)
     # a subset update touches only its rows' buffers; reset_from_prior empties a row's buffer
     before = looped.history_z.clone()
-    looped.update(*[a[:2] if torch.is_tensor(a) else a for a in problem.args], num_iters=1, task_ids=torch.tensor([0, 1]))
+    sub = [a[:2] if torch.is_tensor(a) else a for a in problem.args]
+    looped.update(*sub, num_iters=1, task_ids=torch.tensor([0, 1]))
     assert torch.equal(looped.history_z[2:], before[2:]) and not torch.equal(looped.history_z[:2], before[:2])
     looped.reset_from_prior(torch.tensor([5]))
     assert int(looped.history_count[5]) == 0 and int(looped.history_count[4]) == 2
