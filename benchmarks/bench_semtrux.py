@@ -11,7 +11,9 @@ identical acceptance) and a 30-iteration run.
 
 ``speedup_vs_before`` compares the full iteration with ``eta_search="newton"`` (default) against
 ``eta_search="bisection"`` (the original 33-candidate search), all other code equal.
-``bisection_share`` is the share of the η search in the iteration with the original search.
+``bisection_share`` is the share of the η search in the iteration with the original search. The same
+comparison with the model's log-density as a plain torch function (a fast path, no Pyro trace) is printed
+too: there the target costs less and the η search's share, and so the speed-up, is larger.
 
 Usage: ``python benchmarks/bench_semtrux.py [--quick]``; last line
 ``ms_per_iter_64=X bisection_share=Y speedup_vs_before=Z`` (X for the Newton search).
@@ -31,7 +33,7 @@ from inference.semtrux import SemtruxConfig, SemtruxState, semtrux_step, stein_e
 from inference.semtrux.sample_selection import SampleBuffer, draw_fresh
 from inference.semtrux.stepsize import adapt_stepsize
 from inference.semtrux.weight_update import update_weights
-from inference.target import PyroModelTarget
+from inference.target import CallableTarget, PyroModelTarget
 from inference.toy_models import make_linear_gaussian
 
 
@@ -56,6 +58,28 @@ def stages(gmm, state, target, config, ids) -> dict[str, float]:
         timed("weights", lambda: update_weights(gmm.log_weights, est.reward, config.weight_stepsize,
                                                 config.min_weight))
     return out
+
+
+def fast_linear_gaussian(A: torch.Tensor, y: torch.Tensor, sigma: float) -> CallableTarget:
+    """The same log p̃ as a plain torch function (the model's fast path, no Pyro trace)."""
+
+    def log_p(z: torch.Tensor) -> torch.Tensor:  # z [S, B, d] -> [S, B]
+        resid = y - (A @ z.unsqueeze(-1)).squeeze(-1)
+        return -0.5 * (z * z).sum(-1) - 0.5 * (resid * resid).sum(-1) / sigma**2
+
+    return CallableTarget(log_p)
+
+
+def time_iterations(gmm, state, target, configs, ids, repeats) -> dict[str, float]:
+    """Median ms per iteration for each config, timed alternately from the same state."""
+    times: dict[str, list[float]] = {k: [] for k in configs}
+    with torch.no_grad():
+        for _ in range(repeats):
+            for name, cfg in configs.items():
+                t0 = time.perf_counter()
+                semtrux_step(gmm, state, target, cfg, 0, ids)
+                times[name].append(time.perf_counter() - t0)
+    return {k: 1e3 * statistics.median(v) for k, v in times.items()}
 
 
 def main() -> None:
@@ -118,6 +142,10 @@ def main() -> None:
     print(f"  same step from the same state: max |Δ| means/chol = {step_diff:.2e}, identical acceptance: "
           f"{same_accept}; after 30 iterations max |Δ| of mixture mean/cov = {run_diff:.2e}")
     print(f"  per task-iteration: {med['newton'] / 64:.3f} ms (newton) vs {med['bisection'] / 64:.3f} ms (bisection)")
+    A, y, sigma, _ = prob.args
+    fast = time_iterations(gmm, state, fast_linear_gaussian(A, y, sigma), configs, ids, repeats)
+    print(f"  fast path (plain torch target, no Pyro trace): {fast['bisection']:.2f} ms (bisection) vs "
+          f"{fast['newton']:.2f} ms (newton) per iteration: {fast['bisection'] / fast['newton']:.2f}x")
     print(f"ms_per_iter_64={med['newton']:.2f} bisection_share={old_share:.2f} "
           f"speedup_vs_before={med['bisection'] / med['newton']:.2f}")
 

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from ..gmm import GMM, gaussian_kl, precision_to_chol
-from .eta_search import eta_problem, newton_log_eta
+from .eta_search import closed_form_candidate, eta_problem, newton_log_eta
 
 __all__ = ["TrustRegionResult", "trust_region_update"]
 
@@ -76,31 +76,30 @@ def trust_region_update(
 ) -> TrustRegionResult:
     """Update every component within its KL bound ``eps [B, K]``; infeasible ones stay unchanged.
 
-    ``search="newton"`` finds log η from the closed-form KL (:mod:`.eta_search`) and builds one candidate;
-    components where that candidate fails the numerical feasibility checks (round-off at the boundary)
-    are redone by the bisection. ``search="bisection"`` is the original bisection on log η
+    ``search="newton"`` finds log η from the closed-form KL (:mod:`.eta_search`) and builds the one
+    candidate from the same eigendecomposition (one Cholesky factorisation per component); components
+    where that candidate fails (round-off at the boundary of feasibility) are redone by the bisection.
+    ``search="bisection"`` is the original bisection on log η
     (``bisection_steps`` candidates per component).
     """
     if search not in ("newton", "bisection"):
         raise ValueError(f"search must be 'newton' or 'bisection', got {search!r}")
-    prec = gmm.precisions()
-    prec = 0.5 * (prec + prec.transpose(-1, -2))
-    h = (prec @ gmm.means.unsqueeze(-1)).squeeze(-1)
     R = torch.nan_to_num(R, nan=torch.inf)  # a NaN estimate must make every candidate infeasible
     r = torch.nan_to_num(r, nan=torch.inf)
     if search == "bisection":
-        return _bisection(gmm, prec, h, R, r, eps, bisection_steps, max_log_eta)
+        return _bisection(gmm, R, r, eps, bisection_steps, max_log_eta)
     problem = eta_problem(gmm.chol, R, r, gmm.means)
     log_eta, full_ok, hi_ok = newton_log_eta(problem, eps, max_log_eta, newton_steps)
-    mean, L, kl, ok = _candidate(prec, h, R, r, gmm, eps, log_eta)
-    redo = problem.valid & ~(ok & (full_ok | hi_ok))
-    if redo.any():
-        ref = _bisection(gmm, prec, h, R, r, eps, bisection_steps, max_log_eta)
+    mean, L, kl, ok = closed_form_candidate(problem, gmm.means, log_eta)
+    ok = ok & (kl <= eps)
+    accepted = ok & (full_ok | hi_ok)
+    redo = problem.valid & (full_ok | hi_ok) & ~ok
+    if bool(redo.any()):  # round-off at the boundary of feasibility: these components take the bisection
+        ref = _bisection(gmm, R, r, eps, bisection_steps, max_log_eta)
         return _result(gmm, torch.where(redo[..., None], ref.means, mean),
-                       torch.where(redo[..., None, None], ref.chol, L),
-                       torch.where(redo, ref.accepted, ok & (full_ok | hi_ok)),
+                       torch.where(redo[..., None, None], ref.chol, L), torch.where(redo, ref.accepted, accepted),
                        torch.where(redo, ref.log_eta, log_eta), torch.where(redo, ref.kl, kl))
-    return _result(gmm, mean, L, ok & (full_ok | hi_ok), log_eta, kl)
+    return _result(gmm, mean, L, accepted, log_eta, kl)
 
 
 def _result(gmm: GMM, mean: Tensor, L: Tensor, accepted: Tensor, log_eta: Tensor, kl: Tensor) -> TrustRegionResult:
@@ -113,9 +112,12 @@ def _result(gmm: GMM, mean: Tensor, L: Tensor, accepted: Tensor, log_eta: Tensor
     )
 
 
-def _bisection(gmm: GMM, prec: Tensor, h: Tensor, R: Tensor, r: Tensor, eps: Tensor, bisection_steps: int,
+def _bisection(gmm: GMM, R: Tensor, r: Tensor, eps: Tensor, bisection_steps: int,
                max_log_eta: float) -> TrustRegionResult:
     """The original search: η = 1 if feasible, else bisection on log η in [0, max_log_eta]."""
+    prec = gmm.precisions()
+    prec = 0.5 * (prec + prec.transpose(-1, -2))
+    h = (prec @ gmm.means.unsqueeze(-1)).squeeze(-1)
     zeros = torch.zeros_like(eps)
     _, _, _, full_ok = _candidate(prec, h, R, r, gmm, eps, zeros)
     hi = torch.full_like(eps, max_log_eta)

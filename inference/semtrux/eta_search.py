@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["EtaProblem", "closed_form_kl", "eta_problem", "newton_log_eta"]
+__all__ = ["EtaProblem", "closed_form_candidate", "closed_form_kl", "eta_problem", "newton_log_eta"]
 
 
 @dataclass
@@ -45,6 +45,7 @@ class EtaProblem:
     lam: Tensor
     c: Tensor
     valid: Tensor  # [B, K] the estimate was finite
+    LV: Tensor  # [B, K, d, d] L V: the candidate is mu + LV (c / (eta + lam)), cov LV diag(eta / (eta + lam)) (LV)^T
 
 
 def eta_problem(chol: Tensor, R: Tensor, r: Tensor, means: Tensor) -> EtaProblem:
@@ -59,11 +60,35 @@ def eta_problem(chol: Tensor, R: Tensor, r: Tensor, means: Tensor) -> EtaProblem
     lam, V = torch.linalg.eigh(M)
     c = (V.transpose(-1, -2) @ (Lt @ g.unsqueeze(-1))).squeeze(-1)
     ok = valid & torch.isfinite(lam).all(-1) & torch.isfinite(c).all(-1)
-    return EtaProblem(lam, c, ok)
+    return EtaProblem(lam, c, ok, chol @ V)
+
+
+def closed_form_candidate(p: EtaProblem, means: Tensor, log_eta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The candidate at ``log_eta [B, K]`` from the eigen-data: ``(mean, chol, kl, ok)``.
+
+    One Cholesky factorisation of :math:`\\Sigma' = LV\\operatorname{diag}(x)(LV)^\top` per component
+    (instead of factorising the precision, inverting it and factorising the covariance again); ``ok``
+    means positive definite (closed form and the factorisation agree), finite and ``kl`` is the closed-form
+    KL. Rows that are not ``ok`` hold garbage and must be masked.
+    """
+    eta = torch.exp(log_eta).unsqueeze(-1)
+    t = eta + p.lam
+    pd = (t > 0).all(-1)
+    t = torch.where(t > 0, t, torch.ones_like(t))
+    mean = means + (p.LV @ (p.c / t).unsqueeze(-1)).squeeze(-1)
+    half = p.LV * torch.sqrt(eta / t).unsqueeze(-2)
+    cov = half @ half.transpose(-1, -2)
+    L, info = torch.linalg.cholesky_ex(cov)
+    kl, _ = closed_form_kl(p, log_eta)
+    ok = pd & p.valid & (info == 0) & torch.isfinite(mean).all(-1) & torch.isfinite(L).all(-1).all(-1)
+    # the same numerical guard as the bisection's: L Lᵀ must factorise again (rules out near-singular steps)
+    eye = torch.eye(L.shape[-1], dtype=L.dtype)
+    ok = ok & (torch.linalg.cholesky_ex(torch.where(ok[..., None, None], L @ L.transpose(-1, -2), eye))[1] == 0)
+    return mean, L, kl, ok
 
 
 def closed_form_kl(p: EtaProblem, log_eta: Tensor) -> tuple[Tensor, Tensor]:
-    """``(KL, dKL/dlog η)`` at ``log_eta [B, K]``; ``+inf`` where the candidate is not positive definite."""
+    """``(KL, dKL/dlog η)`` at ``log_eta [..., B, K]``; ``+inf`` where the candidate is not positive definite."""
     eta = torch.exp(log_eta).unsqueeze(-1)
     t = eta + p.lam
     pd = (t > 0).all(-1)
@@ -85,9 +110,8 @@ def newton_log_eta(
     """
     target = torch.log(eps)
     zeros = torch.zeros_like(eps)
-    kl0, _ = closed_form_kl(p, zeros)
     hi = torch.full_like(eps, max_log_eta)
-    kl_hi, _ = closed_form_kl(p, hi)
+    kl0, kl_hi = closed_form_kl(p, torch.stack([zeros, hi]))[0]  # both ends in one evaluation
     full_ok = p.valid & (torch.log(kl0) <= target)
     hi_ok = p.valid & (torch.log(kl_hi) <= target)
     # bracket [lo, hi] with phi(lo) > 0 (or not PD) and phi(hi) <= 0; start at η = 1 or just above the
@@ -95,7 +119,11 @@ def newton_log_eta(
     lo = zeros.clone()
     lam_min = p.lam.min(-1).values
     boundary = torch.log(torch.clamp(-lam_min, min=1.0))
-    u = torch.minimum(torch.where(lam_min < -1.0, boundary + 1e-3, zeros), hi)
+    # start from the large-η asymptote KL ≈ (Σλ²/4 + Σc²/2) / η², clipped to the PD domain and the bracket
+    asym = 0.5 * torch.log((0.25 * (p.lam * p.lam).sum(-1) + 0.5 * (p.c * p.c).sum(-1)) / eps)
+    start = torch.maximum(torch.nan_to_num(asym, nan=0.0, posinf=max_log_eta, neginf=0.0), zeros)
+    start = torch.where(lam_min < -1.0, torch.maximum(start, boundary + 1e-3), start)
+    u = torch.minimum(start, hi)
     for _ in range(iters):
         kl, dkl = closed_form_kl(p, u)
         phi = torch.log(kl) - target
@@ -105,7 +133,7 @@ def newton_log_eta(
         slope = dkl / kl  # d log KL / d log η (< 0)
         nxt = u - phi / slope
         inside = torch.isfinite(nxt) & (nxt >= lo) & (nxt <= hi)
-        done = (phi.abs() < 1e-12) | ~torch.isfinite(phi) & (hi - lo < 1e-12)
+        done = (phi.abs() < 1e-10) | ~torch.isfinite(phi) & (hi - lo < 1e-12)
         u = torch.where(done, u, torch.where(inside, nxt, 0.5 * (lo + hi)))
         if bool((done | full_ok | ~hi_ok).all()):
             break
