@@ -150,15 +150,17 @@ def compare(
     budgets = sorted(budgets)
     rows: list[dict[str, Any]] = []
     _EXTRA[0] = extra_metrics
+    for label in methods:  # a bad method name is an argument error, raised before anything runs
+        name = label.split("@")[0]
+        if not (name.upper() in VARIANTS or name in SVI_GUIDES or name.upper() == "NUTS"):
+            raise ValueError(f"unknown method {name!r}: use a SEMTRUX variant {sorted(VARIANTS)}, "
+                             f"one of {SVI_GUIDES} or 'NUTS'")
     for label in methods:
         name, options = label.split("@")[0], dict(opts.get(label, {}))
         try:
             if name.upper() == "NUTS":
                 new_rows = _run_nuts(label, model, args, kwargs, site, budgets, budget_kind, options, ref, warmup)
             else:
-                if not (name.upper() in VARIANTS or name in SVI_GUIDES):
-                    raise ValueError(f"unknown method {name!r}: use a SEMTRUX variant {sorted(VARIANTS)}, "
-                                     f"one of {SVI_GUIDES} or 'NUTS'")
 
                 def make(name: str = name, options: dict = options) -> Any:
                     if name.upper() in VARIANTS:
