@@ -8,9 +8,10 @@ from .gmm import GMM, GMMTable
 from .guide import GMMGuide, UpdateResult
 from .mcmc import NUTSResult, nuts_posterior
 from .metrics import posterior_accuracy
-from .semtrux import VARIANTS, SemtruxConfig
+from .semtrux import VARIANTS, NonFiniteTargetError, SemtruxConfig
 from .svi import SVI_GUIDES, GradientGMMGuide, SVIRunner
 from .target import CallableTarget, PyroModelTarget, TargetDensity
+from .task_guides import TaskFlowGuide, TaskMVNGuide
 
 __all__ = [
     "GMM",
@@ -21,10 +22,13 @@ __all__ = [
     "GMMTable",
     "GradientGMMGuide",
     "NUTSResult",
+    "NonFiniteTargetError",
     "PyroModelTarget",
     "SVIRunner",
     "SemtruxConfig",
     "TargetDensity",
+    "TaskFlowGuide",
+    "TaskMVNGuide",
     "UpdateResult",
     "compare",
     "nuts_posterior",
