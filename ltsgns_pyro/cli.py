@@ -23,11 +23,21 @@ def _sizes(text: str) -> tuple[int, int, int]:
 
 def cmd_generate(args: argparse.Namespace) -> int:
     from ltsgns_pyro.data.generate import generate_dataset, parse_nu
+    from ltsgns_pyro.data.shards import parse_shard
 
+    shard = parse_shard(args.shard) if args.shard is not None else None
     paths = generate_dataset(
-        args.task, args.out, sizes=args.sizes, seed=args.seed, nu=parse_nu(args.nu), workers=args.workers
+        args.task, args.out, sizes=args.sizes, seed=args.seed, nu=parse_nu(args.nu), workers=args.workers, shard=shard
     )
     for split, p in paths.items():
+        print(f"{split}: {p}")
+    return 0
+
+
+def cmd_merge(args: argparse.Namespace) -> int:
+    from ltsgns_pyro.data.shards import merge_shards
+
+    for split, p in merge_shards(args.dir, args.out).items():
         print(f"{split}: {p}")
     return 0
 
@@ -85,7 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="base seed (each trajectory's seed is derived and stored)")
     g.add_argument("--nu", default="discrete", help="'discrete' {-0.9, 0, 0.49}, 'uniform' U[-0.9, 0.49], or a value")
     g.add_argument("--workers", type=int, default=2, help="worker processes")
+    g.add_argument("--shard", default=None, metavar="I/N", help="generate only shard I of N (0-based); see `merge`")
     g.set_defaults(func=cmd_generate)
+
+    m = sub.add_parser("merge", help="join the shard files in DIR (generate --shard I/N) into DIR/{task}_{split}.h5")
+    m.add_argument("dir", help="folder holding one complete set of shard files")
+    m.add_argument("--out", default=None, help="output folder (default: DIR)")
+    m.set_defaults(func=cmd_merge)
 
     s = sub.add_parser("show", help="draw a trajectory at a few frames to a PNG")
     s.add_argument("file")

@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 
 from inference.rng import derive_seed
 from ltsgns_pyro.data.hdf5 import Normalization, write_trajectories
+from ltsgns_pyro.data.shards import check_shard, select_jobs, write_shard
 from ltsgns_pyro.families import FAMILIES, family
 from ltsgns_pyro.scenes import SimulationError
 from ltsgns_pyro.scenes.trajectory import Trajectory
@@ -69,6 +70,7 @@ def generate_dataset(
     nu: str | float = "discrete",
     workers: int = 2,
     progress: bool = True,
+    shard: tuple[int, int] | None = None,
 ) -> dict[str, Path]:
     """Generate ``out_dir/{task}_{train,val,test}.h5``; returns the written paths by split.
 
@@ -77,22 +79,31 @@ def generate_dataset(
     A draw that the simulator rejects (an element inverts: ``SimulationError``) is never stored; it is
     replaced by the next derived seed (``trajectory_seed(..., attempt)``), the stored seed regenerates the
     stored trajectory, and the rejected seeds are listed in the file's ``rejected_seeds`` attribute.
+
+    ``shard=(I, N)`` generates only shard ``I`` of ``N`` (0-based) and writes shard files instead (world
+    positions, no fitted normalisation); ``ltsgns_pyro.data.shards.merge_shards`` joins a complete set into
+    the files of the unsharded run, bit for bit (module docstring of ``ltsgns_pyro.data.shards``).
     """
     if task not in FAMILIES:
         raise ValueError(f"task: unknown task {task!r}, expected one of {sorted(FAMILIES)}")
     sizes = tuple(family(task).default_splits if sizes is None else sizes)
     if len(sizes) != 3 or any(int(s) < 0 for s in sizes):
         raise ValueError(f"sizes: expected three non-negative integers TRAIN,VAL,TEST, got {sizes}")
+    if shard is not None:
+        shard = check_shard(shard)
     if workers < 1:
         raise ValueError(f"workers: must be at least 1, got {workers}")
     jobs = [(split, (task, seed, split, i, nu)) for split, n in zip(SPLITS, sizes, strict=True) for i in range(int(n))]
+    jobs = [jobs[j] for j in select_jobs(len(jobs), shard)]
     bar = tqdm(total=len(jobs), desc=f"generate {task}", unit="traj", disable=not progress)
     results: list[Trajectory] = []
     rejected: dict[str, list[int]] = {s: [] for s in SPLITS}
+    rejected_owner: dict[str, list[int]] = {s: [] for s in SPLITS}
 
     def collect(split: str, out: tuple[Trajectory, list[tuple[int, str]]]) -> None:
         results.append(out[0])
         rejected[split] += [seed for seed, _ in out[1]]
+        rejected_owner[split] += [jobs[len(results) - 1][1][3]] * len(out[1])  # the split index it replaced
         bar.update()
         bar.set_postfix(rejected=sum(map(len, rejected.values())))
 
@@ -106,6 +117,9 @@ def generate_dataset(
                 collect(split, out)
     bar.close()
     by_split = {s: [tr for (sp, _), tr in zip(jobs, results, strict=True) if sp == s] for s in SPLITS}
+    if shard is not None:
+        indices = {s: [j[3] for sp, j in jobs if sp == s] for s in SPLITS}
+        return write_shard(out_dir, task, shard, sizes, by_split, indices, rejected, rejected_owner, seed, str(nu))
     norm = Normalization.fit(by_split["train"] or results)
     out = {}
     for split in SPLITS:

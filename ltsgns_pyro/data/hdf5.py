@@ -13,16 +13,19 @@ File layout (``schema_version`` 1)::
     /traj_00000/poisson_ratio, youngs_modulus, seed    scalars
     /traj_00000               attrs: the scalar scene parameters
 
-Positions are stored in world units; the per-task normalisation to [-1, 1] (an isotropic scale around a
-per-axis centre, computed on the training split and shared by all splits) is stored in the root
-attributes and applied by the reader (:class:`TrajectoryFile`).
+Array datasets are chunked along their first axis (frames for positions) in chunks of about
+:data:`CHUNK_BYTES`, so a reader can fetch single frames or whole trajectories without reading the file
+(the lazy :class:`ltsgns_pyro.lazy_tasks.LazyTaskSet`). Positions are stored in world units; the per-task
+normalisation to [-1, 1] (an isotropic scale around a per-axis centre, computed on the training split and
+shared by all splits) is stored in the root attributes and applied by the reader (:class:`TrajectoryFile`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -35,6 +38,7 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 1
 GENERATOR_VERSION = "2"  # 2: trajectory seeds from inference.rng.derive_seed
+CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
 
@@ -76,6 +80,18 @@ class Normalization:
         return replace(traj, mesh_pos=self.apply(traj.mesh_pos), collider_pos=self.apply(traj.collider_pos))
 
 
+def chunk_shape(shape: tuple[int, ...], itemsize: int, target_bytes: int = CHUNK_BYTES) -> tuple[int, ...] | None:
+    """Chunks of whole rows along axis 0 of about ``target_bytes`` (None: scalars and empty arrays, contiguous)."""
+    if len(shape) == 0 or 0 in shape:
+        return None
+    row = itemsize * int(np.prod(shape[1:], dtype=np.int64))
+    return (max(1, min(shape[0], target_bytes // max(row, 1))), *shape[1:])
+
+
+def _create(g: h5py.Group, name: str, data: np.ndarray) -> None:
+    g.create_dataset(name, data=data, chunks=chunk_shape(data.shape, data.dtype.itemsize))
+
+
 def write_trajectories(
     path: str | os.PathLike,
     trajectories: Sequence[Trajectory],
@@ -86,8 +102,12 @@ def write_trajectories(
     base_seed: int,
     nu_mode: str,
     rejected_seeds: Sequence[int] = (),
+    extra_attrs: Mapping[str, object] | None = None,
 ) -> Path:
-    """Write ``trajectories`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    """Write ``trajectories`` to ``path`` atomically (temporary file in the same folder, then rename).
+
+    ``extra_attrs`` are further root attributes (e.g. the shard bookkeeping of ``ltsgns_pyro.data.shards``).
+    """
     path = Path(path)
     if task not in FAMILIES:
         raise ValueError(f"write_trajectories: task must be one of {tuple(FAMILIES)}, got {task!r}")
@@ -110,6 +130,7 @@ def write_trajectories(
                 norm_scale=float(normalization.scale),
                 rejected_seeds=np.asarray(list(rejected_seeds), dtype=np.int64),
             )
+            f.attrs.update(dict(extra_attrs or {}))
             for i, tr in enumerate(trajectories):
                 if tr.task != task:
                     raise ValueError(
@@ -117,12 +138,12 @@ def write_trajectories(
                     )
                 tr.validate()
                 g = f.create_group(f"traj_{i:05d}")
-                g.create_dataset("mesh_pos", data=tr.mesh_pos.astype(np.float64))
-                g.create_dataset("faces", data=tr.faces.astype(np.int64))
-                g.create_dataset("edges", data=tr.edges.astype(np.int64))
-                g.create_dataset(fam.kinematic_name, data=tr.collider_pos.astype(np.float64))
+                _create(g, "mesh_pos", tr.mesh_pos.astype(np.float64))
+                _create(g, "faces", tr.faces.astype(np.int64))
+                _create(g, "edges", tr.edges.astype(np.int64))
+                _create(g, fam.kinematic_name, tr.collider_pos.astype(np.float64))
                 if fam.stores_collider_faces:
-                    g.create_dataset("collider_faces", data=tr.collider_faces.astype(np.int64))
+                    _create(g, "collider_faces", tr.collider_faces.astype(np.int64))
                 g.create_dataset("poisson_ratio", data=float(tr.poisson_ratio))
                 g.create_dataset("youngs_modulus", data=float(tr.youngs_modulus))
                 g.create_dataset("seed", data=int(tr.seed))
@@ -192,10 +213,24 @@ class TrajectoryFile:
     def __iter__(self):
         return (self[i] for i in range(len(self)))
 
-    def _read(self, index: int) -> Trajectory:
+    def read(self, index: int, handle: h5py.File | None = None) -> Trajectory:
+        """Trajectory ``index`` read from the file now (not cached); ``handle``: an open ``h5py.File`` of it."""
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"{self.path}: trajectory index {index} out of range [0, {len(self)})")
+        return self._read(index % len(self), handle)
+
+    def shapes(self, index: int, handle: h5py.File | None = None) -> dict[str, tuple[int, ...]]:
+        """Shapes of the array datasets of trajectory ``index`` (HDF5 metadata only, no data read)."""
+        with contextlib.ExitStack() as stack:
+            f = handle if handle is not None else stack.enter_context(h5py.File(self.path, "r"))
+            g = f[self._names[index]]
+            return {k: tuple(g[k].shape) for k in g.keys()}
+
+    def _read(self, index: int, handle: h5py.File | None = None) -> Trajectory:
         name = self._names[index]
         kin = family(self.task).kinematic_name
-        with h5py.File(self.path, "r") as f:
+        with contextlib.ExitStack() as stack:
+            f = handle if handle is not None else stack.enter_context(h5py.File(self.path, "r"))
             g = f[name]
             missing = [k for k in (*_REQUIRED, kin) if k not in g]
             if missing:
