@@ -223,6 +223,7 @@ class TaskSet:
             raise ValueError("TaskSet: the source holds no trajectories")
         if context not in ("mesh", "pointcloud"):
             raise ValueError(f"TaskSet.context: expected 'mesh' or 'pointcloud', got {context!r}")
+        self.context = context
         first = self.trajectories[0]
         for i, tr in enumerate(self.trajectories):
             if tr.mesh_pos.shape != first.mesh_pos.shape or tr.collider_pos.shape != first.collider_pos.shape:
@@ -235,12 +236,25 @@ class TaskSet:
                 raise ValueError(f"TaskSet: trajectory {i} is a {tr.task!r} trajectory, trajectory 0 {first.task!r}")
             if not np.isfinite(tr.mesh_pos).all():
                 raise ValueError(f"TaskSet: trajectory {i} has NaN or Inf positions")
+        self._configure(first, graphs, num_anchors, point_noise, num_points, dtype)
+        self._graphs: dict[tuple[int, int], Graph] = {}
+        self._pos = [torch.as_tensor(tr.mesh_pos, dtype=dtype) for tr in self.trajectories]
+
+    def _configure(
+        self,
+        first: Trajectory,
+        graphs: AnchorGraphBuilder | None,
+        num_anchors: int,
+        point_noise: float,
+        num_points: int | None,
+        dtype: torch.dtype,
+    ) -> None:
+        """The settings shared by all trajectories, taken from the first (also used by ``LazyTaskSet``)."""
         self.task = first.task
         self.family: TaskFamily = family(first.task)
         self.graphs = graphs if graphs is not None else AnchorGraphBuilder.for_task(self.task)
         if self.graphs.spec.dim != first.dim:
             raise ValueError(f"TaskSet.graphs: the builder's spec is {self.graphs.spec.dim}D, the data {first.dim}D")
-        self.context = context
         self.num_steps = first.num_steps
         self.num_anchors = min(num_anchors, self.num_steps)
         self.point_noise = point_noise
@@ -251,8 +265,14 @@ class TaskSet:
             self.surface_nodes = torch.as_tensor(boundary_edges(self.faces).ravel()).unique()
         else:
             self.surface_nodes = torch.arange(first.mesh_pos.shape[1])
-        self._graphs: dict[tuple[int, int], Graph] = {}
-        self._pos = [torch.as_tensor(tr.mesh_pos, dtype=dtype) for tr in self.trajectories]
+
+    def _trajectory(self, traj: int) -> Trajectory:
+        """Trajectory ``traj`` (normalised); ``LazyTaskSet`` reads it on demand."""
+        return self.trajectories[traj]
+
+    def _positions(self, traj: int) -> torch.Tensor:
+        """``[T+1, N, D]`` mesh positions of trajectory ``traj`` as a tensor of ``dtype``."""
+        return self._pos[traj]
 
     def __len__(self) -> int:
         return len(self.trajectories)
@@ -290,11 +310,11 @@ class TaskSet:
         """The anchor graph of trajectory ``traj`` at frame ``anchor`` (cached)."""
         key = (traj, anchor)
         if key not in self._graphs:
-            self._graphs[key] = self.graphs(self.trajectories[traj], anchor, self.dtype)
+            self._graphs[key] = self.graphs(self._trajectory(traj), anchor, self.dtype)
         return self._graphs[key]
 
     def _clouds(self, traj: int, steps: np.ndarray, seed: int, epoch: int) -> torch.Tensor:
-        tr = self.trajectories[traj]
+        tr = self._trajectory(traj)
         out = []
         for s in steps:
             kw = {}
@@ -347,7 +367,7 @@ class TaskSet:
         ti = torch.as_tensor(traj_index, dtype=torch.long)
         a_t = torch.as_tensor(anchors, dtype=torch.long)
         c_t = torch.as_tensor(ctx)
-        pos = torch.stack([self._pos[i] for i in traj_index])  # [B, T+1, N, D]
+        pos = torch.stack([self._positions(i) for i in traj_index])  # [B, T+1, N, D]
         anchor_pos = pos[torch.arange(len(ti)), a_t]
         context_pos = pos[torch.arange(len(ti)).unsqueeze(1), c_t] if self.context == "mesh" else None
         clouds = mask = None
@@ -391,13 +411,27 @@ class TaskSet:
         """One epoch over all auxiliary tasks in shuffled order (SPEC §2); deterministic in (seed, epoch).
 
         Batches are in the ``"train"`` id space: ``task_ids`` index a table of ``num_train_tasks`` rows.
+        :meth:`train_plan` gives the same batches as :class:`BatchSpec` s (for assembly elsewhere, e.g. in
+        the worker processes of ``ltsgns_pyro.loader``).
         """
+        return (spec.build(self) for spec in self.train_plan(epoch, batch_cost, context_range, resample, seed))
+
+    def train_plan(
+        self,
+        epoch: int,
+        batch_cost: float = 60.0,
+        context_range: tuple[int, int] = (1, 29),
+        resample: bool = True,
+        seed: int = 0,
+    ) -> list[BatchSpec]:
+        """The batches of :meth:`train_batches` as specs: every random draw of the epoch, no data touched."""
         lo, hi = context_range
         if not 1 <= lo <= hi:
             raise ValueError(f"context_range: expected 1 <= lo <= hi, got {context_range}")
         rng = np.random.default_rng(derive_seed(seed, STREAM_TRAIN_EPOCH, epoch))
         order = rng.permutation(self.num_train_tasks)
         pos = 0
+        plan = []
         while pos < len(order):
             c = int(rng.integers(lo, hi + 1))
             bs = batch_size_for(c, batch_cost)
@@ -411,7 +445,8 @@ class TaskSet:
                     for t, a in zip(trajs, anchors, strict=True)
                 ]
             )
-            yield self.make_batch(trajs, anchors, ctx, id_space="train", seed=seed, epoch=epoch)
+            plan.append(BatchSpec(tuple(map(int, trajs)), tuple(map(int, anchors)), ctx, "train", None, seed, epoch))
+        return plan
 
     def _context_for(self, traj: int, anchor: int, c: int, rng: np.random.Generator | None, seed: int) -> np.ndarray:
         future = np.arange(anchor + 1, self.num_steps + 1)
@@ -426,11 +461,16 @@ class TaskSet:
 
         Batches are in the ``"test"`` id space: ``task_ids`` are trajectory indices (``num_test_tasks`` rows).
         """
+        return (spec.build(self) for spec in self.test_plan(context_size, batch_size, seed))
+
+    def test_plan(self, context_size: int, batch_size: int = 16, seed: int = 0) -> list[BatchSpec]:
+        """The batches of :meth:`test_batches` as specs."""
         if not 0 <= context_size <= self.num_steps:
             raise ValueError(f"context_size: must lie in [0, {self.num_steps}], got {context_size}")
-        steps = list(range(self.num_steps + 1))
+        steps = tuple(range(self.num_steps + 1))
+        plan = []
         for start in range(0, len(self), batch_size):
-            idx = list(range(start, min(start + batch_size, len(self))))
+            idx = tuple(range(start, min(start + batch_size, len(self))))
             ctx = np.stack(
                 [
                     np.sort(
@@ -441,4 +481,34 @@ class TaskSet:
                     for i in idx
                 ]
             )
-            yield self.make_batch(idx, [0] * len(idx), ctx, id_space="test", target_steps=steps, seed=seed)
+            plan.append(BatchSpec(idx, (0,) * len(idx), ctx, "test", steps, seed, -1))
+        return plan
+
+
+@dataclass(frozen=True)
+class BatchSpec:
+    """Everything that decides one batch, without its data: the arguments of :meth:`TaskSet.make_batch`.
+
+    A plan (list of specs) is drawn in one process; ``spec.build(taskset)`` assembles the batch anywhere
+    (an eager or a lazy task set of the same data, a ``DataLoader`` worker) with identical contents.
+    """
+
+    traj_index: tuple[int, ...]
+    anchors: tuple[int, ...]
+    context_steps: np.ndarray
+    id_space: str
+    target_steps: tuple[int, ...] | None
+    seed: int
+    epoch: int
+
+    def build(self, taskset: TaskSet) -> TaskBatch:
+        """``taskset.make_batch`` with this spec's arguments."""
+        return taskset.make_batch(
+            self.traj_index,
+            self.anchors,
+            self.context_steps,
+            id_space=self.id_space,
+            target_steps=self.target_steps,
+            seed=self.seed,
+            epoch=self.epoch,
+        )

@@ -1,0 +1,126 @@
+"""Data sets larger than memory (issue 13, SPEC §2): lazy task set, byte-bounded cache, DataLoader workers."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from ltsgns_pyro.data.generate import generate_dataset
+from ltsgns_pyro.data.hdf5 import CHUNK_BYTES, TrajectoryFile, chunk_shape
+from ltsgns_pyro.data.lru import ByteLRU, nbytes
+from ltsgns_pyro.lazy_tasks import LazyTaskSet
+from ltsgns_pyro.loader import test_loader as make_test_loader
+from ltsgns_pyro.loader import train_loader
+from ltsgns_pyro.tasks import TaskSet
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lazy")
+    return generate_dataset("plate", out, sizes=(4, 0, 3), seed=11, workers=1, progress=False)
+
+
+def assert_same(a, b, where="batch"):
+    """Recursive bitwise equality of batches (tensors: dtype and bytes; arrays; dataclasses; scalars)."""
+    assert type(a) is type(b), where
+    if isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b), where
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and np.array_equal(a, b), where
+    elif dataclasses.is_dataclass(a):
+        for f in dataclasses.fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name), f"{where}.{f.name}")
+    else:
+        assert a == b, where
+
+
+@pytest.mark.parametrize("context, cache_mb", [("mesh", 0.3), ("mesh", 64.0), ("pointcloud", 0.0)])
+def test_lazy_batches_equal_eager_batches(data, context, cache_mb):
+    eager = TaskSet(TrajectoryFile(data["train"]), context=context, num_anchors=10)
+    lazy = LazyTaskSet(data["train"], cache_mb=cache_mb, context=context, num_anchors=10)
+    assert len(lazy.cache) == 0  # opening reads no trajectory into memory
+    assert len(lazy) == len(eager) == 4 and lazy.num_train_tasks == eager.num_train_tasks
+    epochs = (0, 1) if context == "mesh" else (0,)
+    for epoch in epochs:
+        pairs = list(zip(eager.train_batches(epoch, seed=3), lazy.train_batches(epoch, seed=3), strict=True))
+        assert len(pairs) > 1
+        for a, b in pairs:
+            assert_same(a, b)
+    for a, b in zip(eager.train_batches(0, resample=False), lazy.train_batches(0, resample=False), strict=True):
+        assert_same(a, b)
+    assert_same(lazy.trajectories[2], eager.trajectories[2])
+
+
+def test_lazy_test_batches_equal_eager(data):
+    eager, lazy = TaskSet(TrajectoryFile(data["test"])), LazyTaskSet(data["test"], cache_mb=0.2)
+    batches = zip(eager.test_batches(5, batch_size=2, seed=1), lazy.test_batches(5, batch_size=2, seed=1), strict=True)
+    for a, b in batches:
+        assert_same(a, b)
+        assert b.target_pos.shape == (b.num_tasks, 51, 81, 2)
+
+
+def test_cache_bound_is_respected_and_evicts(data):
+    lazy = LazyTaskSet(data["train"], cache_mb=0.25, num_anchors=10)
+    for _ in lazy.train_batches(0):
+        assert lazy.cache.bytes <= lazy.cache.limit_bytes
+        assert lazy.cache.bytes == sum(size for _, size in lazy.cache._items.values())
+    info = lazy.cache_info()
+    assert info["limit_bytes"] == int(0.25 * 2**20) and 0 < info["peak_bytes"] <= info["limit_bytes"]
+    assert info["evictions"] > 0 and info["hits"] > 0
+    # a trajectory entry is its arrays plus the float32 positions
+    tr = lazy.trajectories[0]
+    assert nbytes((tr, torch.as_tensor(tr.mesh_pos, dtype=torch.float32))) == nbytes(tr) + tr.mesh_pos.size * 4
+    # the eager set's graph cache grows with the data; a big lazy cache holds everything once
+    big = LazyTaskSet(data["train"], cache_mb=64, num_anchors=10)
+    list(big.train_batches(0))
+    assert big.cache_info()["evictions"] == 0 and len(big.cache) == 4 + 4 * 10
+
+
+def test_byte_lru_evicts_least_recently_used():
+    lru = ByteLRU(100)
+    arr = {k: np.zeros(n, np.uint8) for k, n in (("a", 40), ("b", 40), ("c", 30), ("big", 101))}
+    for k in ("a", "b"):
+        lru.get_or_make(k, lambda k=k: arr[k])
+    lru.get_or_make("a", lambda: pytest.fail("a is cached"))  # a becomes most recent
+    lru.get_or_make("c", lambda: arr["c"])  # 110 > 100: evicts b, the least recently used
+    assert "a" in lru and "c" in lru and "b" not in lru and lru.bytes == 70
+    assert lru.get_or_make("big", lambda: arr["big"]) is arr["big"] and "big" not in lru and lru.bytes == 70
+    assert lru.info()["hits"] == 1 and lru.info()["misses"] == 4 and lru.info()["evictions"] == 1
+    with pytest.raises(ValueError, match="limit_bytes"):
+        ByteLRU(-1)
+
+
+def test_dataloader_order_and_content_independent_of_workers(data):
+    lazy = LazyTaskSet(data["train"], cache_mb=0.5, num_anchors=10)
+    reference = list(TaskSet(TrajectoryFile(data["train"]), num_anchors=10).train_batches(2, seed=4))
+    for workers in (0, 1, 2):
+        got = list(train_loader(lazy, 2, num_workers=workers, seed=4, prefetch_factor=2))
+        assert len(got) == len(reference)
+        for a, b in zip(reference, got, strict=True):
+            assert_same(a, b, f"workers={workers}")
+    test = LazyTaskSet(data["test"], cache_mb=0.5)
+    ref = list(test.test_batches(10, batch_size=2))
+    for a, b in zip(ref, make_test_loader(test, 10, batch_size=2, num_workers=2), strict=True):
+        assert_same(a, b)
+
+
+def test_writer_chunks_along_frames(data):
+    assert chunk_shape((51, 81, 2), 8) == (51, 81, 2)  # a plate trajectory is one chunk
+    assert chunk_shape((1001, 2000, 3), 8) == (CHUNK_BYTES // 48000, 2000, 3)  # big: whole frames per chunk
+    assert chunk_shape((), 8) is None and chunk_shape((0, 3), 8) is None
+    with h5py.File(data["train"]) as f:
+        d = f["traj_00000/mesh_pos"]
+        assert d.chunks == chunk_shape(d.shape, 8) and f["traj_00000/faces"].chunks is not None
+
+
+def test_lazy_rejects_bad_arguments(data, tmp_path):
+    with pytest.raises(ValueError, match="cache_mb"):
+        LazyTaskSet(data["train"], cache_mb=-1)
+    with pytest.raises(ValueError, match="normalised"):
+        LazyTaskSet(TrajectoryFile(data["train"], normalized=False))
+    with pytest.raises(ValueError, match="num_workers"):
+        train_loader(LazyTaskSet(data["train"]), 0, num_workers=-1)
