@@ -18,6 +18,8 @@ ALLOWED = {
     "likelihood": set(),
     "graph": {"families", "scenes"},
     "tasks": {"graph", "data", "families", "scenes"},
+    "lazy_tasks": {"tasks", "graph", "data", "families", "scenes"},
+    "loader": {"lazy_tasks", "tasks", "graph", "data", "families", "scenes"},
     "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
     "cli": {"model", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"},
 }
