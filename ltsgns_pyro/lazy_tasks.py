@@ -145,4 +145,9 @@ class LazyTaskSet(TaskSet):
         state = dict(self.__dict__)
         state["_h5"], state["_h5_pid"] = None, None
         state["cache"] = ByteLRU(self.cache.limit_bytes)
+        del state["family"]  # the registry entry (holds a mappingproxy); looked up again on unpickling
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.family = family(self.task)

@@ -124,3 +124,14 @@ def test_lazy_rejects_bad_arguments(data, tmp_path):
         LazyTaskSet(TrajectoryFile(data["train"], normalized=False))
     with pytest.raises(ValueError, match="num_workers"):
         train_loader(LazyTaskSet(data["train"]), 0, num_workers=-1)
+
+
+def test_pickled_lazy_set_reopens_the_file_with_an_empty_cache(data):
+    import pickle
+
+    lazy = LazyTaskSet(data["train"], cache_mb=8, num_anchors=5)
+    first = next(iter(lazy.train_batches(0)))
+    assert len(lazy.cache) > 0
+    clone = pickle.loads(pickle.dumps(lazy))  # what a spawned DataLoader worker receives
+    assert len(clone.cache) == 0 and clone.cache.limit_bytes == lazy.cache.limit_bytes
+    assert_same(first, next(iter(clone.train_batches(0))))
