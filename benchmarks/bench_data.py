@@ -110,11 +110,15 @@ def child(mode: str, path: str, epochs: int, workers: int, cache_mb: float) -> d
         ts = TaskSet(TrajectoryFile(path)) if mode == "eager" else LazyTaskSet(path, cache_mb=cache_mb)
         t1 = time.perf_counter()
         batches = tasks = 0
+        epoch_s, epoch_batches = [], []
         for epoch in range(epochs):
+            te, nb = time.perf_counter(), batches
             it = ts.train_batches(epoch) if mode == "eager" else train_loader(ts, epoch, num_workers=workers)
             for b in it:
                 batches += 1
                 tasks += b.num_tasks
+            epoch_s.append(time.perf_counter() - te)
+            epoch_batches.append(batches - nb)
         t2 = time.perf_counter()
     return dict(
         mode=mode,
@@ -125,6 +129,8 @@ def child(mode: str, path: str, epochs: int, workers: int, cache_mb: float) -> d
         iter_s=t2 - t1,
         batches=batches,
         tasks=tasks,
+        epoch_s=epoch_s,
+        epoch_batches=epoch_batches,
     )
 
 
@@ -177,14 +183,20 @@ def main() -> None:
         f"\nplate, {args.epochs} epoch(s) of training batches; lazy: cache {args.cache_mb:g} MB per process, "
         f"{args.workers} DataLoader workers (machine shared and loaded: timings are noisy)"
     )
-    cols = ("trajs", "mode", "file_mb", "base_mb", "peak_mb", "open_s", "batches", "batch/s")
-    print(" ".join(f"{c:>{w}}" for c, w in zip(cols, (6, 6, 8, 8, 8, 7, 8, 8), strict=True)))
+    cols = ("trajs", "mode", "file_mb", "base_mb", "peak_mb", "open_s", "batches", "batch/s", "ep0 b/s", "later b/s")
+    print(" ".join(f"{c:>{w}}" for c, w in zip(cols, (6, 6, 8, 8, 8, 7, 8, 8, 8, 10), strict=True)))
     for r in rows:
         rate = r["batches"] / r["iter_s"]
+        first = r["epoch_batches"][0] / r["epoch_s"][0]
+        later = sum(r["epoch_batches"][1:]) / sum(r["epoch_s"][1:]) if len(r["epoch_s"]) > 1 else float("nan")
         print(
             f"{r['trajectories']:>6} {r['mode']:>6} {r['file_mb']:>8.1f} {r['base_mb']:>8.0f} {r['peak_mb']:>8.0f} "
-            f"{r['open_s']:>7.2f} {r['batches']:>8} {rate:>8.1f}"
+            f"{r['open_s']:>7.2f} {r['batches']:>8} {rate:>8.1f} {first:>8.1f} {later:>10.1f}"
         )
+    print(
+        "ep0: the first epoch, where both modes build every anchor graph; later: the eager set reuses its graphs "
+        "(cached without bound), the lazy set rebuilds those that left its cache"
+    )
     small, large = rows[:2], rows[2:]
     e, lz = large
     print(

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
+import numpy as np
 import torch
 
-from ltsgns_pyro.data.hdf5 import TrajectoryFile
+from ltsgns_pyro.data.hdf5 import DatasetError, TrajectoryFile
 from ltsgns_pyro.data.lru import ByteLRU
 from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import AnchorGraphBuilder, Graph
@@ -112,8 +114,26 @@ class LazyTaskSet(TaskSet):
         return self._h5
 
     def _entry(self, traj: int) -> tuple[Trajectory, torch.Tensor]:
+        """Trajectory ``traj`` and its position tensor, through the cache.
+
+        The first read of a trajectory reads and validates everything and caches its small per-trajectory
+        part (mesh topology, material, seed, parameters) as a separate entry; while that entry is cached, a
+        re-read fetches only the two position datasets (several times faster).
+        """
+
         def load() -> tuple[Trajectory, torch.Tensor]:
-            tr = self.file.read(traj, self._handle())
+            static = self.cache.get(("static", traj))
+            if static is None:
+                tr = self.file.read(traj, self._handle())
+                empty = np.empty((0, *tr.mesh_pos.shape[1:])), np.empty((0, *tr.collider_pos.shape[1:]))
+                self.cache.put(("static", traj), replace(tr, mesh_pos=empty[0], collider_pos=empty[1]))
+            else:
+                mesh, kinematic = self.file.read_positions(traj, self._handle())
+                tr = replace(static, mesh_pos=mesh, collider_pos=kinematic)
+                try:
+                    tr.validate()
+                except ValueError as e:
+                    raise DatasetError(f"{self.file.path}: trajectory {traj}: {e}") from e
             return tr, torch.as_tensor(tr.mesh_pos, dtype=self.dtype)
 
         return self.cache.get_or_make(("traj", traj), load)

@@ -77,7 +77,19 @@ def test_cache_bound_is_respected_and_evicts(data):
     # the eager set's graph cache grows with the data; a big lazy cache holds everything once
     big = LazyTaskSet(data["train"], cache_mb=64, num_anchors=10)
     list(big.train_batches(0))
-    assert big.cache_info()["evictions"] == 0 and len(big.cache) == 4 + 4 * 10
+    assert big.cache_info()["evictions"] == 0 and len(big.cache) == 2 * 4 + 4 * 10  # traj + static + graphs
+
+
+def test_reread_of_positions_only_equals_full_read(data, monkeypatch):
+    lazy = LazyTaskSet(data["train"], cache_mb=8)
+    eager = TaskSet(TrajectoryFile(data["train"]))
+    lazy.trajectories[1]
+    lazy.cache.discard(("traj", 1))  # the per-trajectory part stays cached: the re-read fetches positions only
+    assert ("static", 1) in lazy.cache and ("traj", 1) not in lazy.cache
+    monkeypatch.setattr(lazy.file, "read", lambda *a: pytest.fail("a full read although the static part is cached"))
+    assert_same(lazy.trajectories[1], eager.trajectories[1])
+    assert_same(lazy._positions(1), eager._positions(1))
+    assert lazy.cache.get(("static", 1)).mesh_pos.nbytes == 0
 
 
 def test_byte_lru_evicts_least_recently_used():

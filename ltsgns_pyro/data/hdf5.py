@@ -219,6 +219,18 @@ class TrajectoryFile:
             raise IndexError(f"{self.path}: trajectory index {index} out of range [0, {len(self)})")
         return self._read(index % len(self), handle)
 
+    def read_positions(self, index: int, handle: h5py.File | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Only the mesh and kinematic positions of trajectory ``index`` (normalised if the reader is), as
+        :meth:`read` gives them: the per-frame part of a trajectory, for readers that keep the rest."""
+        kin = family(self.task).kinematic_name
+        with contextlib.ExitStack() as stack:
+            f = handle if handle is not None else stack.enter_context(h5py.File(self.path, "r"))
+            g = f[self._names[index]]
+            mesh, kinematic = g["mesh_pos"][()], g[kin][()]
+        if self.normalized:
+            return self.normalization.apply(mesh), self.normalization.apply(kinematic)
+        return mesh, kinematic
+
     def shapes(self, index: int, handle: h5py.File | None = None) -> dict[str, tuple[int, ...]]:
         """Shapes of the array datasets of trajectory ``index`` (HDF5 metadata only, no data read)."""
         with contextlib.ExitStack() as stack:

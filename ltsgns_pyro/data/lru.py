@@ -51,25 +51,45 @@ class ByteLRU:
     def __contains__(self, key: Hashable) -> bool:
         return key in self._items
 
+    def get(self, key: Hashable, default: Any = None) -> Any:
+        """The cached value of ``key`` (now the most recently used), or ``default`` (counted as a miss)."""
+        item = self._items.get(key)
+        if item is None:
+            self.misses += 1
+            return default
+        self._items.move_to_end(key)
+        self.hits += 1
+        return item[0]
+
+    def put(self, key: Hashable, value: Any) -> None:
+        """Store ``value`` under ``key``, evicting least recently used entries; not stored if it exceeds the limit."""
+        size = self._size_of(value)
+        if key in self._items:
+            self.bytes -= self._items.pop(key)[1]
+        if size > self.limit_bytes:
+            return
+        while self.bytes + size > self.limit_bytes:
+            _, (_, old) = self._items.popitem(last=False)
+            self.bytes -= old
+            self.evictions += 1
+        self._items[key] = (value, size)
+        self.bytes += size
+        self.peak_bytes = max(self.peak_bytes, self.bytes)
+
     def get_or_make(self, key: Hashable, make: Callable[[], Any]) -> Any:
         """The cached value of ``key``, or ``make()`` (then cached if it fits)."""
-        item = self._items.get(key)
-        if item is not None:
-            self._items.move_to_end(key)
-            self.hits += 1
-            return item[0]
-        self.misses += 1
-        value = make()
-        size = self._size_of(value)
-        if size <= self.limit_bytes:
-            while self.bytes + size > self.limit_bytes:
-                _, (_, old) = self._items.popitem(last=False)
-                self.bytes -= old
-                self.evictions += 1
-            self._items[key] = (value, size)
-            self.bytes += size
-            self.peak_bytes = max(self.peak_bytes, self.bytes)
+        missing = object()
+        value = self.get(key, missing)
+        if value is missing:
+            value = make()
+            self.put(key, value)
         return value
+
+    def discard(self, key: Hashable) -> None:
+        """Drop the entry of ``key`` if there is one."""
+        item = self._items.pop(key, None)
+        if item is not None:
+            self.bytes -= item[1]
 
     def clear(self) -> None:
         """Drop every entry (statistics are kept)."""
