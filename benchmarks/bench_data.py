@@ -8,7 +8,8 @@ each set and mode a fresh subprocess builds the task set and iterates ``--epochs
 * ``eager``: ``TaskSet(TrajectoryFile(...))`` in the process (all trajectories in memory, graphs cached
   without bound as they are built);
 * ``lazy``: ``LazyTaskSet(path, cache_mb=--cache-mb)`` with batches assembled by ``--workers``
-  DataLoader worker processes (``ltsgns_pyro.loader.train_loader``).
+  DataLoader worker processes (``ltsgns_pyro.loader.train_loader``);
+* ``lazy0`` (large set only): the same lazy set assembling batches in the process itself.
 
 Memory is the peak, sampled every 20 ms, of the proportional set size (PSS, Linux ``smaps_rollup``) summed
 over the process and its worker processes (pages shared after fork counted once), so workers are charged
@@ -108,6 +109,7 @@ def child(mode: str, path: str, epochs: int, workers: int, cache_mb: float) -> d
     with mem:
         t0 = time.perf_counter()
         ts = TaskSet(TrajectoryFile(path)) if mode == "eager" else LazyTaskSet(path, cache_mb=cache_mb)
+        workers = 0 if mode == "lazy0" else workers
         t1 = time.perf_counter()
         batches = tasks = 0
         epoch_s, epoch_batches = [], []
@@ -173,7 +175,7 @@ def main() -> None:
             )["train"]
             mb = path.stat().st_size / 2**20
             print(f"generated {n} plate trajectories ({mb:.1f} MB on disk) in {time.perf_counter() - t0:.1f} s")
-            for mode in ("eager", "lazy"):
+            for mode in ("eager", "lazy") if n == base else ("eager", "lazy", "lazy0"):
                 r = measure(mode, path, args)
                 r["file_mb"] = mb
                 rows.append(r)
@@ -194,11 +196,12 @@ def main() -> None:
             f"{r['open_s']:>7.2f} {r['batches']:>8} {rate:>8.1f} {first:>8.1f} {later:>10.1f}"
         )
     print(
+        "lazy0: lazy, batches assembled in the process (no workers); "
         "ep0: the first epoch, where both modes build every anchor graph; later: the eager set reuses its graphs "
         "(cached without bound), the lazy set rebuilds those that left its cache"
     )
     small, large = rows[:2], rows[2:]
-    e, lz = large
+    e, lz = large[:2]
     print(
         f"\nlarge/base peak memory: eager {e['peak_mb'] / small[0]['peak_mb']:.2f}x, "
         f"lazy {lz['peak_mb'] / small[1]['peak_mb']:.2f}x; lazy/eager throughput on the large set "
