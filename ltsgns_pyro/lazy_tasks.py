@@ -3,9 +3,12 @@
 :class:`LazyTaskSet` is a :class:`~ltsgns_pyro.tasks.TaskSet` whose trajectories stay in the file: a batch
 reads the trajectories it needs (whole chunked datasets, ``ltsgns_pyro.data.hdf5``), decodes and normalises
 them exactly as the eager reader does, and builds its anchor graphs with the same builder, so every batch
-equals the eager task set's batch bit for bit. Decoded trajectories (with their position tensors) and built
-graphs share one :class:`~ltsgns_pyro.data.lru.ByteLRU` of ``cache_mb`` megabytes; memory use is the
-cache bound plus one batch, whatever the size of the data set. Each process (``DataLoader`` worker) opens
+equals the eager task set's batch bit for bit. ``cache_mb`` megabytes are split between three
+:class:`~ltsgns_pyro.data.lru.ByteLRU` s: the small per-trajectory parts (topology, material, parameters:
+1/8; while cached, a re-read fetches only the positions), decoded trajectories with their position tensors,
+and built graphs (``graph_share``, default 1/4: within an epoch each anchor graph is used once, so graphs
+pay off only when they all fit, while a trajectory serves ~30 tasks). Memory use is the cache bound plus
+one batch, whatever the size of the data set. Each process (``DataLoader`` worker) opens
 the file itself and keeps its own cache.
 """
 
@@ -28,6 +31,7 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 from ltsgns_pyro.tasks import TaskSet
 
 MB = 1 << 20
+STATIC_SHARE = 1 / 8  # part of the cache bound for the per-trajectory parts (topology, material, parameters)
 
 
 class _TrajectoryView(Sequence):
@@ -52,7 +56,8 @@ class LazyTaskSet(TaskSet):
 
     Args:
         source: path of a data file (``ltsgns generate``) or an open :class:`TrajectoryFile` (normalised).
-        cache_mb: bound of the cache of decoded trajectories and built graphs, in MB (``0``: no cache).
+        cache_mb: bound of the caches of decoded trajectories and built graphs together, in MB (``0``: no cache).
+        graph_share: the part of ``cache_mb`` for built graphs (in ``[0, 1 - 1/8]``; module docstring).
         graphs, context, num_anchors, point_noise, num_points, dtype: as for :class:`TaskSet`.
 
     Opening reads one trajectory and the dataset shapes of the others (HDF5 metadata); a trajectory with
@@ -64,6 +69,7 @@ class LazyTaskSet(TaskSet):
         self,
         source: str | os.PathLike | TrajectoryFile,
         cache_mb: float = 256.0,
+        graph_share: float = 0.25,
         graphs: AnchorGraphBuilder | None = None,
         context: str = "mesh",
         num_anchors: int = 30,
@@ -81,8 +87,13 @@ class LazyTaskSet(TaskSet):
         if context not in ("mesh", "pointcloud"):
             raise ValueError(f"TaskSet.context: expected 'mesh' or 'pointcloud', got {context!r}")
         self.context = context
+        if not 0 <= graph_share <= 1 - STATIC_SHARE:
+            raise ValueError(f"LazyTaskSet.graph_share: must lie in [0, {1 - STATIC_SHARE}], got {graph_share}")
         self.cache_mb = float(cache_mb)
-        self.cache = ByteLRU(int(cache_mb * MB))
+        limit = int(cache_mb * MB)
+        self.static_cache = ByteLRU(int(limit * STATIC_SHARE))
+        self.graph_cache = ByteLRU(int(limit * graph_share))
+        self.cache = ByteLRU(limit - self.static_cache.limit_bytes - self.graph_cache.limit_bytes)
         self._h5: h5py.File | None = None
         self._h5_pid: int | None = None
         kin = family(self.file.task).kinematic_name
@@ -122,11 +133,11 @@ class LazyTaskSet(TaskSet):
         """
 
         def load() -> tuple[Trajectory, torch.Tensor]:
-            static = self.cache.get(("static", traj))
+            static = self.static_cache.get(traj)
             if static is None:
                 tr = self.file.read(traj, self._handle())
                 empty = np.empty((0, *tr.mesh_pos.shape[1:])), np.empty((0, *tr.collider_pos.shape[1:]))
-                self.cache.put(("static", traj), replace(tr, mesh_pos=empty[0], collider_pos=empty[1]))
+                self.static_cache.put(traj, replace(tr, mesh_pos=empty[0], collider_pos=empty[1]))
             else:
                 mesh, kinematic = self.file.read_positions(traj, self._handle())
                 tr = replace(static, mesh_pos=mesh, collider_pos=kinematic)
@@ -136,7 +147,7 @@ class LazyTaskSet(TaskSet):
                     raise DatasetError(f"{self.file.path}: trajectory {traj}: {e}") from e
             return tr, torch.as_tensor(tr.mesh_pos, dtype=self.dtype)
 
-        return self.cache.get_or_make(("traj", traj), load)
+        return self.cache.get_or_make(traj, load)
 
     def _trajectory(self, traj: int) -> Trajectory:
         return self._entry(traj)[0]
@@ -146,13 +157,20 @@ class LazyTaskSet(TaskSet):
 
     def graph(self, traj: int, anchor: int) -> Graph:
         """The anchor graph of trajectory ``traj`` at frame ``anchor`` (through the cache)."""
-        return self.cache.get_or_make(
-            ("graph", traj, anchor), lambda: self.graphs(self._trajectory(traj), anchor, self.dtype)
+        return self.graph_cache.get_or_make(
+            (traj, anchor), lambda: self.graphs(self._trajectory(traj), anchor, self.dtype)
         )
 
+    @property
+    def caches(self) -> dict[str, ByteLRU]:
+        """The three caches: ``static`` (per-trajectory parts), ``trajectories``, ``graphs``."""
+        return {"static": self.static_cache, "trajectories": self.cache, "graphs": self.graph_cache}
+
     def cache_info(self) -> dict[str, int]:
-        """The cache's statistics (:meth:`ByteLRU.info`) in this process."""
-        return self.cache.info()
+        """Statistics of the caches together in this process (:meth:`ByteLRU.info`, summed; ``peak_bytes`` is
+        the sum of the caches' peaks, an upper bound of the joint peak)."""
+        infos = [c.info() for c in self.caches.values()]
+        return {k: sum(i[k] for i in infos) for k in infos[0]}
 
     def close(self) -> None:
         """Close this process's file handle (reopened on the next read)."""
@@ -164,7 +182,8 @@ class LazyTaskSet(TaskSet):
         """Pickled without the file handle and with an empty cache (a worker process reads for itself)."""
         state = dict(self.__dict__)
         state["_h5"], state["_h5_pid"] = None, None
-        state["cache"] = ByteLRU(self.cache.limit_bytes)
+        for name in ("cache", "static_cache", "graph_cache"):
+            state[name] = ByteLRU(getattr(self, name).limit_bytes)
         del state["family"]  # the registry entry (holds a mappingproxy); looked up again on unpickling
         return state
 

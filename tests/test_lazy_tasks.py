@@ -42,7 +42,7 @@ def assert_same(a, b, where="batch"):
 def test_lazy_batches_equal_eager_batches(data, context, cache_mb):
     eager = TaskSet(TrajectoryFile(data["train"]), context=context, num_anchors=10)
     lazy = LazyTaskSet(data["train"], cache_mb=cache_mb, context=context, num_anchors=10)
-    assert len(lazy.cache) == 0  # opening reads no trajectory into memory
+    assert lazy.cache_info()["entries"] == 0  # opening reads no trajectory into memory
     assert len(lazy) == len(eager) == 4 and lazy.num_train_tasks == eager.num_train_tasks
     epochs = (0, 1) if context == "mesh" else (0,)
     for epoch in epochs:
@@ -66,8 +66,9 @@ def test_lazy_test_batches_equal_eager(data):
 def test_cache_bound_is_respected_and_evicts(data):
     lazy = LazyTaskSet(data["train"], cache_mb=0.25, num_anchors=10)
     for _ in lazy.train_batches(0):
-        assert lazy.cache.bytes <= lazy.cache.limit_bytes
-        assert lazy.cache.bytes == sum(size for _, size in lazy.cache._items.values())
+        for cache in lazy.caches.values():
+            assert cache.bytes <= cache.limit_bytes
+            assert cache.bytes == sum(size for _, size in cache._items.values())
     info = lazy.cache_info()
     assert info["limit_bytes"] == int(0.25 * 2**20) and 0 < info["peak_bytes"] <= info["limit_bytes"]
     assert info["evictions"] > 0 and info["hits"] > 0
@@ -77,19 +78,20 @@ def test_cache_bound_is_respected_and_evicts(data):
     # the eager set's graph cache grows with the data; a big lazy cache holds everything once
     big = LazyTaskSet(data["train"], cache_mb=64, num_anchors=10)
     list(big.train_batches(0))
-    assert big.cache_info()["evictions"] == 0 and len(big.cache) == 2 * 4 + 4 * 10  # traj + static + graphs
+    assert big.cache_info()["evictions"] == 0 and big.cache_info()["entries"] == 2 * 4 + 4 * 10  # traj, static, graphs
+    assert len(big.graph_cache) == 40 and len(big.static_cache) == 4
 
 
 def test_reread_of_positions_only_equals_full_read(data, monkeypatch):
     lazy = LazyTaskSet(data["train"], cache_mb=8)
     eager = TaskSet(TrajectoryFile(data["train"]))
     lazy.trajectories[1]
-    lazy.cache.discard(("traj", 1))  # the per-trajectory part stays cached: the re-read fetches positions only
-    assert ("static", 1) in lazy.cache and ("traj", 1) not in lazy.cache
+    lazy.cache.discard(1)  # the per-trajectory part stays cached: the re-read fetches positions only
+    assert 1 in lazy.static_cache and 1 not in lazy.cache
     monkeypatch.setattr(lazy.file, "read", lambda *a: pytest.fail("a full read although the static part is cached"))
     assert_same(lazy.trajectories[1], eager.trajectories[1])
     assert_same(lazy._positions(1), eager._positions(1))
-    assert lazy.cache.get(("static", 1)).mesh_pos.nbytes == 0
+    assert lazy.static_cache.get(1).mesh_pos.nbytes == 0
 
 
 def test_byte_lru_evicts_least_recently_used():
@@ -132,6 +134,8 @@ def test_writer_chunks_along_frames(data):
 def test_lazy_rejects_bad_arguments(data, tmp_path):
     with pytest.raises(ValueError, match="cache_mb"):
         LazyTaskSet(data["train"], cache_mb=-1)
+    with pytest.raises(ValueError, match="graph_share"):
+        LazyTaskSet(data["train"], graph_share=0.9)
     with pytest.raises(ValueError, match="normalised"):
         LazyTaskSet(TrajectoryFile(data["train"], normalized=False))
     with pytest.raises(ValueError, match="num_workers"):
@@ -143,7 +147,7 @@ def test_pickled_lazy_set_reopens_the_file_with_an_empty_cache(data):
 
     lazy = LazyTaskSet(data["train"], cache_mb=8, num_anchors=5)
     first = next(iter(lazy.train_batches(0)))
-    assert len(lazy.cache) > 0
+    assert lazy.cache_info()["entries"] > 0
     clone = pickle.loads(pickle.dumps(lazy))  # what a spawned DataLoader worker receives
-    assert len(clone.cache) == 0 and clone.cache.limit_bytes == lazy.cache.limit_bytes
+    assert clone.cache_info()["entries"] == 0 and clone.cache_info()["limit_bytes"] == lazy.cache_info()["limit_bytes"]
     assert_same(first, next(iter(clone.train_batches(0))))
