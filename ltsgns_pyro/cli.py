@@ -1,11 +1,10 @@
-"""Command line interface: ``ltsgns {run,generate,show,export}``."""
+"""Command line interface: ``ltsgns {run,train,evaluate,generate,show,export}``."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 
 def _sizes(text: str) -> tuple[int, int, int]:
@@ -54,16 +53,56 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """The main job on the embedded default: small plate data set and a picture of it."""
-    from ltsgns_pyro.data.generate import generate_dataset
-    from ltsgns_pyro.data.hdf5 import TrajectoryFile
-    from ltsgns_pyro.data.plot import plot_frames, save_figure
+    """The main job on the embedded default: simulate plates, train plate-tiny, evaluate, write report.md."""
+    from ltsgns_pyro.train.main_job import main_job
 
-    out = Path(args.out)
-    paths = generate_dataset("plate", out / "data", sizes=(4, 1, 1), seed=args.seed, workers=2)
-    tr = TrajectoryFile(paths["train"])[0]
-    fig = plot_frames(tr.mesh_pos, tr.faces, tr.collider_pos, tr.collider_faces, title="plate train #0")
-    print(save_figure(fig, out / "plate_train_0.png"))
+    torch_threads(args.threads)
+    print(main_job(args.out, seed=args.seed, progress=not args.quiet))
+    return 0
+
+
+def _run_config(args: argparse.Namespace):
+    from ltsgns_pyro.train import load_config, preset
+
+    if (args.config is None) == (args.preset is None):
+        raise ValueError("give exactly one of --config FILE or --preset NAME")
+    return load_config(args.config) if args.config else preset(args.preset)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Meta-train a model (SPEC §7) into RUN; ``--resume`` continues from RUN/last.pt."""
+    from ltsgns_pyro.train import train
+
+    torch_threads(args.threads)
+    r = train(_run_config(args), args.data, args.out, seed=args.seed, device=args.device, resume=args.resume,
+              progress=not args.quiet)
+    print(f"epochs={r.epochs} steps={r.steps} best_val_mse={r.best_val:.4g} wall_s={r.wall_s:.1f} out={r.out_dir}")
+    return 3 if r.diverged else 0
+
+
+def torch_threads(n: int | None) -> None:
+    import torch
+
+    if n:
+        torch.set_num_threads(n)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Evaluate a trained run on a split: eval.csv, eval.json and figures in RUN/eval_{split}_{type}/."""
+    from ltsgns_pyro.train.evaluation import evaluate_run
+
+    torch_threads(args.threads)
+    contexts = tuple(int(c) for c in args.context.split(",")) if args.context else None
+    out = evaluate_run(
+        args.run, args.data, split=args.split, contexts=contexts, context_type=args.context_type, iters=args.iters,
+        samples=args.samples, out_dir=args.out, progress=not args.quiet, method=args.method,
+    )
+    for r in out.rows:
+        print(
+            f"{r['method']:>14s} C={r['context_size']:>2d} "
+            f"rollout_mse={r['rollout_mse']:.4g}±{r['rollout_mse_std']:.2g} "
+            f"last_step_mse={r['last_step_mse']:.4g} coverage90={r['coverage90']:.3f}"
+        )
     return 0
 
 
@@ -74,7 +113,36 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="the main job on the embedded default (small end-to-end run)")
     r.add_argument("--out", default="runs/default", help="output folder")
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
+
+    t = sub.add_parser("train", help="meta-train LTS-GNS on DIR/{task}_{train,val}.h5 (SPEC §7)")
+    t.add_argument("--config", default=None, help="TOML run config")
+    t.add_argument("--preset", default=None, help="named preset: plate-paper, tissue-paper, plate-cpu, tissue-cpu, "
+                   "plate-tiny")
+    t.add_argument("--data", required=True, help="data folder")
+    t.add_argument("--out", required=True, help="run folder (checkpoints, metrics.csv)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    t.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
+    t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=cmd_train)
+
+    v = sub.add_parser("evaluate", help="evaluate a trained run on a split (SPEC §7)")
+    v.add_argument("run", help="run folder")
+    v.add_argument("--data", required=True, help="data folder")
+    v.add_argument("--split", default="test", choices=["train", "val", "test"])
+    v.add_argument("--context", default=None, help="comma-separated context sizes (default: the config's)")
+    v.add_argument("--context-type", default="mesh", choices=["mesh", "pointcloud"])
+    v.add_argument("--iters", type=int, default=None, help="SEMTRUX iterations (default: the config's, 100)")
+    v.add_argument("--samples", type=int, default=None, help="samples of the posterior-predictive mean")
+    v.add_argument("--method", default="ltsgns", help="predictor to evaluate beside 'nothing moves'")
+    v.add_argument("--out", default=None, help="output folder (default RUN/eval_{split}_{context-type})")
+    v.add_argument("--threads", type=int, default=None)
+    v.add_argument("--quiet", action="store_true")
+    v.set_defaults(func=cmd_evaluate)
 
     g = sub.add_parser("generate", help="simulate a data set: DIR/{task}_{train,val,test}.h5")
     g.add_argument("task", choices=["plate", "tissue"])

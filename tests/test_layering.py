@@ -16,7 +16,9 @@ ALLOWED = {
     "nn": set(),
     "likelihood": set(),
     "model": {"nn", "graph", "data", "scenes", "likelihood"},
-    "cli": {"model", "nn", "graph", "data", "scenes", "likelihood"},
+    "evaluate": {"model", "nn", "graph", "data", "scenes", "likelihood"},
+    "train": {"evaluate", "model", "nn", "graph", "data", "scenes", "likelihood"},
+    "cli": {"train", "evaluate", "model", "nn", "graph", "data", "scenes", "likelihood"},
 }
 
 

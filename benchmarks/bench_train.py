@@ -1,0 +1,194 @@
+"""Benchmark of meta-training and test-time inference (issue: meta-training, evaluation and the main job).
+
+Measured side by side in one run, on simulated trajectories and the paper-sized models (untrained: speed only):
+
+1. θ-step throughput on plate tasks (plate-paper model, batch cost 60): ms per graph for one training step
+   (SEMTRUX update + forward/backward + Adam), the share of SEMTRUX in it, and the Pyro-native θ step
+   (``Trace_ELBO(num_particles=32, vectorize_particles=True)`` on the σ-rescaled model) against the manual
+   one on the same batches.
+2. Test-time inference per task for 1 / 10 / 100 SEMTRUX iterations (plate, C = 10, mesh context).
+3. One target evaluation (log p̃ and ∇_z for K·N_c = 120 samples per task) with point-cloud context against
+   mesh context at the same C = 10 (plate), with the nearest-neighbour Chamfer of ``likelihood.py`` and
+   with the dense reference formula.
+4. A learned full tissue trajectory against the FEM simulator for the same trajectory: prediction alone, and
+   prediction + 100 SEMTRUX iterations (tissue-paper model; ``--quick`` times 10 iterations and scales by 10).
+
+Usage: ``python benchmarks/bench_train.py [--quick] [--threads N]``. Last line:
+``train_ms_per_graph=X semtrux_share=Y infer100_s_per_task=Z learned_vs_fem=R learned_with_inference_vs_fem=Q``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from dataclasses import replace
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from inference import CallableTarget  # noqa: E402
+from ltsgns_pyro import likelihood  # noqa: E402
+from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
+from ltsgns_pyro.data.tasks import TaskSet  # noqa: E402
+from ltsgns_pyro.graph import AnchorGraphBuilder  # noqa: E402
+from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
+from ltsgns_pyro.train import preset  # noqa: E402
+from ltsgns_pyro.train.components import build_model, semtrux_config  # noqa: E402
+from ltsgns_pyro.train.loop import epoch_batches, make_guide, make_predictor  # noqa: E402
+from ltsgns_pyro.train.step import theta_step  # noqa: E402
+
+
+def tasks_of(trajs, task: str, context: str = "mesh") -> TaskSet:
+    norm = Normalization.fit(trajs)
+    trajs = [norm.normalize(t) for t in trajs]
+    return TaskSet(trajs, AnchorGraphBuilder.for_task(task, trajs[0].dim), context=context)
+
+
+def bench_theta_step(plate: TaskSet, steps: int) -> tuple[float, float, float]:
+    cfg = preset("plate-paper")
+    out = {}
+    shares = []
+    for mode in ("manual", "svi"):
+        torch.manual_seed(0)
+        model = build_model(plate, cfg)
+        guide = make_guide(model, plate.num_train_tasks, cfg, 0)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
+        tc = replace(cfg.train, theta_step=mode)
+        per_graph = []
+        for i, batch in enumerate(epoch_batches(plate, cfg, 0, 0)):
+            if i > steps:
+                break
+            s = theta_step(model, guide, opt, batch, tc, 0, i)
+            if i:  # the first step warms up
+                per_graph.append(1e3 * s.step_s / s.batch_size)
+                if mode == "manual":
+                    shares.append(s.semtrux_s / s.step_s)
+        out[mode] = statistics.median(per_graph)
+    share = statistics.median(shares)
+    print(
+        f"θ step (plate-paper model, batch cost 60, {steps} steps): manual {out['manual']:.1f} ms/graph "
+        f"(SEMTRUX share {share:.2f}), Pyro Trace_ELBO {out['svi']:.1f} ms/graph, "
+        f"svi/manual {out['svi'] / out['manual']:.2f}"
+    )
+    return out["manual"], share, out["svi"]
+
+
+def bench_inference(plate: TaskSet, iters: list[int], num_tasks: int) -> dict[int, float]:
+    cfg = preset("plate-paper")
+    torch.manual_seed(0)
+    model = build_model(plate, cfg)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    batch = next(plate.test_batches(10, batch_size=num_tasks))
+    out = {}
+    for n in iters:
+        pred = make_predictor(model, len(plate), cfg, 0, iters=n)
+        out[n] = pred.infer(batch) / batch.num_tasks
+        print(f"test-time inference, {n:>3d} SEMTRUX iterations, C = 10: {out[n]:.3f} s/task ({batch.num_tasks} tasks)")
+    return out
+
+
+def dense_chamfer(pred, cloud, mask=None):
+    d2 = (pred.unsqueeze(-2) - cloud.unsqueeze(-3)).square().sum(-1)
+    return d2.amin(-1).mean(-1) + d2.amin(-2).mean(-1)
+
+
+def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> tuple[float, float, float]:
+    cfg = preset("plate-paper")
+    mesh = tasks_of(trajs, "plate", "mesh")
+    pc = tasks_of(trajs, "plate", "pointcloud")
+    torch.manual_seed(0)
+    model = build_model(mesh, cfg)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    sc = semtrux_config("SEMTRUX", 3, 8, 40)
+    S = sc.num_components * sc.samples_per_component
+    z = torch.randn(S, num_tasks, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    times = {}
+    variants = [("mesh", mesh, None), ("pointcloud", pc, None)] + ([("dense", pc, dense_chamfer)] if dense else [])
+    for name, ts, chamfer in variants:
+        batch = next(ts.test_batches(10, batch_size=num_tasks))
+        target = CallableTarget(model.target(batch, 0.01))
+        real = likelihood.chamfer_distance
+        import ltsgns_pyro.model as model_module
+
+        if chamfer is not None:
+            model_module.chamfer_log_factor.__globals__["chamfer_distance"] = chamfer
+        try:
+            target.log_density_and_grad(z)
+            ts_ = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                target.log_density_and_grad(z)
+                ts_.append(time.perf_counter() - t0)
+        finally:
+            model_module.chamfer_log_factor.__globals__["chamfer_distance"] = real
+        times[name] = statistics.median(ts_)
+    msg = (
+        f"one target evaluation, plate, C = 10, {num_tasks} tasks x {S} samples: mesh {times['mesh']:.3f} s, "
+        f"point cloud {times['pointcloud']:.3f} s (ratio {times['pointcloud'] / times['mesh']:.2f})"
+    )
+    if dense:
+        msg += f", dense reference Chamfer {times['dense']:.3f} s (ratio {times['dense'] / times['mesh']:.2f})"
+    print(msg)
+    return times["mesh"], times["pointcloud"], times.get("dense", float("nan"))
+
+
+def bench_fem(quick: bool) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    tr = generate_tissue(11)
+    fem_s = time.perf_counter() - t0
+    ts = tasks_of([tr, generate_tissue(12)], "tissue")
+    cfg = preset("tissue-paper")
+    torch.manual_seed(0)
+    model = build_model(ts, cfg)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    batch = next(ts.test_batches(10, batch_size=1))
+    z = torch.zeros(1, 8)
+    with torch.no_grad():
+        model.predict(batch, z)
+        t0 = time.perf_counter()
+        model.predict(batch, z)
+        pred_s = time.perf_counter() - t0
+    n = 10 if quick else 100
+    pred = make_predictor(model, len(ts), replace(cfg, eval=replace(cfg.eval, samples_per_component=40)), 0, iters=n)
+    inf_s = pred.infer(batch) * (100 / n)
+    print(
+        f"tissue trajectory ({tr.num_steps} steps, {tr.mesh_pos.shape[1]} nodes): FEM {fem_s:.2f} s, learned "
+        f"prediction {1e3 * pred_s:.1f} ms ({fem_s / pred_s:.0f}x), prediction + 100 SEMTRUX iterations "
+        f"{inf_s + pred_s:.2f} s ({fem_s / (inf_s + pred_s):.2f}x)" + (" [10 iterations timed, x10]" if quick else "")
+    )
+    return fem_s / pred_s, fem_s / (inf_s + pred_s)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer steps and repeats (about a minute)")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    n_traj = 3 if args.quick else 8
+    trajs = [generate_plate(s) for s in range(n_traj)]
+    plate = tasks_of(trajs, "plate")
+    ms, share, _ = bench_theta_step(plate, 3 if args.quick else 10)
+    inf = bench_inference(plate, [1, 10] if args.quick else [1, 10, 100], 2 if args.quick else 8)
+    infer100 = inf[100] if 100 in inf else 10 * inf[10]
+    if args.quick:
+        print(f"infer100 estimated as 10 x the 10-iteration time: {infer100:.3f} s/task")
+    bench_pointcloud(trajs, 2 if args.quick else 8, 1 if args.quick else 3, dense=not args.quick)
+    lv, lvi = bench_fem(args.quick)
+    print(f"machine: {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"train_ms_per_graph={ms:.2f} semtrux_share={share:.3f} infer100_s_per_task={infer100:.3f} "
+        f"learned_vs_fem={lv:.1f} learned_with_inference_vs_fem={lvi:.3f}"
+    )
+
+
+if __name__ == "__main__":
+    np.seterr(all="ignore")
+    main()

@@ -1,0 +1,121 @@
+"""Predictors: given a test batch with C context frames, return predicted full trajectories and timings.
+
+Everything :func:`~ltsgns_pyro.evaluate.evaluation.evaluate` knows about a method is the :class:`Predictor`
+protocol, so baselines (MGN, MGN(M), MGN(MP)) plug in by implementing ``__call__(batch, num_samples)``.
+
+* :class:`LTSGNSPredictor` — test-time inference (SPEC §6–7): fresh guide rows from the prior, ``iters``
+  SEMTRUX iterations with σ on the C context frames through the model's fast target, then the trajectory
+  from one z ~ q (the reference protocol), the posterior-predictive mean over S samples, and predictive
+  draws ``ŷ(z) + σ·ε`` for the spread and the calibration.
+* :class:`NothingMovesPredictor` — the trivial reference: the anchor state held for every step.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+
+from inference import GMMGuide, SemtruxConfig
+from ltsgns_pyro.data.tasks import TaskBatch
+from ltsgns_pyro.model import LTSGNS
+
+
+@dataclass
+class Prediction:
+    """Predicted trajectories at ``batch.target_steps``, all ``[B, Q, N, D]`` (draws ``[S, B, Q, N, D]``).
+
+    Attributes:
+        single: from one posterior sample (reference protocol).
+        mean: posterior-predictive mean over S samples.
+        draws: predictive draws for the spread and the calibration, or None for a deterministic method.
+        inference_s: wall time of inference for the batch (0 for methods without inference).
+        prediction_s: wall time of predicting the single-sample trajectories of the batch.
+    """
+
+    single: torch.Tensor
+    mean: torch.Tensor
+    draws: torch.Tensor | None
+    inference_s: float
+    prediction_s: float
+
+
+class Predictor(Protocol):
+    """A method under evaluation: ``name`` and ``__call__(batch, num_samples) -> Prediction``."""
+
+    name: str
+
+    def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction: ...
+
+
+class NothingMovesPredictor:
+    """The anchor state held at every step ("nothing moves")."""
+
+    name = "nothing_moves"
+
+    def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction:
+        t0 = time.perf_counter()
+        q = len(batch.target_steps)
+        pred = batch.anchor_pos.unsqueeze(1).expand(-1, q, -1, -1).clone()
+        return Prediction(pred, pred, None, 0.0, time.perf_counter() - t0)
+
+
+class LTSGNSPredictor:
+    """LTS-GNS with SEMTRUX test-time inference on the batch's context.
+
+    Args:
+        model: the trained model (parameters are not changed).
+        num_tasks: rows of the guide table (the split's trajectory count; task ids are trajectory indices).
+        config: SEMTRUX settings at test time.
+        iters: SEMTRUX iterations from the prior.
+        sigma: likelihood σ at test time (paper 0.01).
+        calibration_samples: predictive draws for the spread and the 90 % interval.
+        seed: seed of the guide's streams and of the posterior samples.
+    """
+
+    name = "ltsgns"
+
+    def __init__(
+        self,
+        model: LTSGNS,
+        num_tasks: int,
+        config: SemtruxConfig,
+        iters: int = 100,
+        sigma: float = 0.01,
+        calibration_samples: int = 32,
+        seed: int = 0,
+    ) -> None:
+        self.model = model
+        self.guide = GMMGuide(model, num_tasks=num_tasks, config=config, seed=seed)
+        self.iters, self.sigma, self.calibration_samples, self.seed = iters, sigma, calibration_samples, seed
+
+    def infer(self, batch: TaskBatch) -> float:
+        """Fresh rows from the prior and ``iters`` SEMTRUX iterations; returns the wall time."""
+        t0 = time.perf_counter()
+        ids = batch.task_ids.cpu()
+        self.guide.reset_from_prior(ids)
+        if self.iters and batch.context_size:
+            self.guide.update(num_iters=self.iters, task_ids=ids, target=self.model.target(batch, self.sigma))
+        return time.perf_counter() - t0
+
+    def _z(self, n: int, batch: TaskBatch, stream: int) -> torch.Tensor:
+        ids = batch.task_ids.cpu()
+        g = torch.Generator().manual_seed(hash((self.seed, stream, batch.context_size, int(ids[0]))) % (2**62))
+        p = next(self.model.parameters())
+        return self.guide.sample_latent(n, ids, g).to(device=p.device, dtype=p.dtype)
+
+    def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction:
+        inference_s = self.infer(batch)
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            enc = self.model.encode(batch)
+            single = self.model.predict(batch, self._z(1, batch, 0)[0], encoding=enc)
+            prediction_s = time.perf_counter() - t0
+            mean = self.model.predict(batch, self._z(num_samples, batch, 1), encoding=enc).mean(0)
+            zc = self._z(self.calibration_samples, batch, 2)
+            draws = self.model.predict(batch, zc, encoding=enc)
+            g = torch.Generator().manual_seed(self.seed * 7 + batch.context_size)
+            draws = draws + self.sigma * torch.randn(draws.shape, generator=g, dtype=draws.dtype).to(draws.device)
+        return Prediction(single, mean, draws, inference_s, prediction_s)

@@ -1,0 +1,204 @@
+"""Meta-training (SPEC §7): θ step, checkpoints, SIGKILL + resume bit-identical, divergence, refused checkpoints,
+evaluation outputs and a reduced main job."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from ltsgns_pyro import cli
+from ltsgns_pyro.data.generate import generate_dataset
+from ltsgns_pyro.model import ModelConfig
+from ltsgns_pyro.train import DataConfig, EvalConfig, RunConfig, TrainConfig, train
+from ltsgns_pyro.train.checkpoint import load_checkpoint
+from ltsgns_pyro.train.components import build_model, load_tasks
+from ltsgns_pyro.train.loop import epoch_batches, make_guide
+from ltsgns_pyro.train.main_job import main_job
+from ltsgns_pyro.train.step import theta_step
+
+ROOT = Path(__file__).resolve().parents[1]
+
+MICRO = RunConfig(
+    model=ModelConfig(latent=8, num_blocks=1, repeats=1, decoder_hidden=8, decoder_layers=1),
+    data=DataConfig(num_anchors=3, batch_cost=6.0, context_max=8),
+    train=TrainConfig(
+        epochs=3, batches_per_epoch=3, lr=1e-3, z_samples=4, samples_per_component=4, validate_every=1, val_iters=2,
+        checkpoint_every_steps=1,
+    ),
+    eval=EvalConfig(iters=2, samples_per_component=4, contexts=(1, 3), samples=2, calibration_samples=4),
+)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("plate")
+    generate_dataset("plate", d, sizes=(2, 1, 2), seed=3, workers=1, progress=False)
+    return d
+
+
+def _tensors(ck):
+    out = {}
+    for part in ("model", "guide"):
+        out.update({f"{part}.{k}": v for k, v in ck[part].items()})
+    for i, st in ck["optimizer"]["state"].items():
+        out.update({f"adam.{i}.{k}": v for k, v in st.items()})
+    return out
+
+
+def _same(a, b):
+    ta, tb = _tensors(a), _tensors(b)
+    assert ta.keys() == tb.keys()
+    for k in ta:
+        assert torch.equal(ta[k], tb[k]), k
+
+
+def _train_cmd(cfg_file, data_dir, out, resume=False):
+    cmd = [sys.executable, "-m", "ltsgns_pyro.cli", "train", "--config", str(cfg_file), "--data", str(data_dir),
+           "--out", str(out), "--threads", "1", "--quiet"]
+    return cmd + (["--resume"] if resume else [])
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(ROOT), "OMP_WAIT_POLICY": "PASSIVE"}
+
+
+def test_sigkilled_run_resumes_bit_identical(data_dir, tmp_path):
+    cfg_file = tmp_path / "micro.toml"
+    cfg_file.write_text(MICRO.to_toml())
+    ref = tmp_path / "ref"
+    subprocess.run(_train_cmd(cfg_file, data_dir, ref), env=_env(), check=True, capture_output=True, timeout=300)
+    run = tmp_path / "killed"
+    p = subprocess.Popen(_train_cmd(cfg_file, data_dir, run), env=_env(), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    metrics = run / "metrics.csv"
+    deadline = time.time() + 240
+    while time.time() < deadline and p.poll() is None:  # kill in the middle of epoch 1 (steps 4..6)
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 5:
+            break
+        time.sleep(0.02)
+    assert p.poll() is None, "the run finished before it could be killed"
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    killed_at = load_checkpoint(run / "last.pt")["step"]
+    assert 0 < killed_at < 9
+    subprocess.run(_train_cmd(cfg_file, data_dir, run, resume=True), env=_env(), check=True, capture_output=True,
+                   timeout=300)
+    a, b = load_checkpoint(ref / "last.pt"), load_checkpoint(run / "last.pt")
+    assert a["step"] == b["step"] == 9 and a["epoch"] == b["epoch"] == 3
+    _same(a, b)
+    _same(load_checkpoint(ref / "best.pt"), load_checkpoint(run / "best.pt"))
+    strip = lambda p: [ln.rsplit(",", 3)[0] for ln in p.read_text().splitlines()]  # noqa: E731 - drop timings
+    assert strip(ref / "metrics.csv") == strip(run / "metrics.csv")
+    assert len(strip(run / "metrics.csv")) == 10
+
+
+def test_checkpoint_from_other_config_or_data_is_refused(data_dir, tmp_path):
+    out = tmp_path / "run"
+    cfg = replace(MICRO, train=replace(MICRO.train, epochs=1))
+    train(cfg, data_dir, out, progress=False, log=lambda s: None)
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(cfg, data_dir, out, progress=False)
+    other = replace(cfg, train=replace(cfg.train, lr=2e-3))
+    with pytest.raises(ValueError, match=r"train\.lr is 0\.001 there, 0\.002 here"):
+        train(other, data_dir, out, resume=True, progress=False)
+    d2 = tmp_path / "other_data"
+    generate_dataset("plate", d2, sizes=(2, 1, 1), seed=4, workers=1, progress=False)
+    with pytest.raises(ValueError, match="another data set: the train file's fingerprint"):
+        train(cfg, d2, out, resume=True, progress=False)
+    with pytest.raises(ValueError, match="seed"):
+        train(cfg, data_dir, out, resume=True, seed=5, progress=False)
+
+
+def test_divergence_stops_naming_the_step_and_keeps_the_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
+    from ltsgns_pyro.model import LTSGNS
+
+    real = LTSGNS.log_likelihood
+    calls = {"n": 0}
+
+    def poisoned(self, batch, z, encoding=None, sigma=None):
+        out = real(self, batch, z, encoding, sigma)
+        if torch.is_grad_enabled() and z.requires_grad is False and sigma == 1.0:  # the θ loss's call
+            calls["n"] += 1
+            if calls["n"] >= 5:
+                return out * float("nan")
+        return out
+
+    monkeypatch.setattr(LTSGNS, "log_likelihood", poisoned)
+    cfg = replace(MICRO, train=replace(MICRO.train, checkpoint_every_steps=0))
+    lines = []
+    r = train(cfg, data_dir, tmp_path / "run", progress=False, log=lines.append)
+    assert r.diverged and "step 4" in r.diverged and "NaN" in r.diverged
+    assert r.steps == 4
+    ck = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ck["step"] == 3 and ck["epoch"] == 1  # the epoch-end checkpoint before the bad step
+    assert all(torch.isfinite(v).all() for v in ck["model"].values())
+    assert cli.main(["train", "--config", str(_write(tmp_path, cfg)), "--data", str(data_dir), "--out",
+                     str(tmp_path / "run2"), "--quiet"]) == 3
+
+
+def _write(tmp_path, cfg):
+    f = tmp_path / "cfg.toml"
+    f.write_text(cfg.to_toml())
+    return f
+
+
+def test_svi_theta_step_has_the_manual_gradient(data_dir):
+    """Pyro's Trace_ELBO on the σ-rescaled model gives the manual θ gradient (posteriors made point masses so
+    that both paths see the same z)."""
+    cfg = replace(MICRO, data=replace(MICRO.data, dtype="float64"))
+    tasks = load_tasks(data_dir, cfg, "train")
+    batch = next(epoch_batches(tasks, cfg, 0, 0))
+    grads = {}
+    for mode in ("manual", "svi"):
+        torch.manual_seed(0)
+        model = build_model(tasks, cfg)
+        guide = make_guide(model, tasks.num_train_tasks, cfg, 0)
+        guide.chol.mul_(1e-7)
+        guide.means.copy_(guide.means[:, :1].expand_as(guide.means))
+        guide._sync_table()
+        opt = torch.optim.SGD(model.parameters(), lr=0.0)
+        tc = replace(cfg.train, theta_step=mode, semtrux_variant="SEMTRUX_STATIC", kl_bound=1e-12)
+        theta_step(model, guide, opt, batch, tc, 0, 0)
+        grads[mode] = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+    torch.testing.assert_close(grads["svi"], grads["manual"], rtol=1e-4, atol=1e-8)
+    assert grads["manual"].abs().max() > 0
+
+
+def test_evaluate_cli_writes_tables_and_figures(data_dir, tmp_path):
+    out = tmp_path / "run"
+    train(replace(MICRO, train=replace(MICRO.train, epochs=1)), data_dir, out, progress=False, log=lambda s: None)
+    assert cli.main(["evaluate", str(out), "--data", str(data_dir), "--context", "1,4", "--iters", "3", "--samples",
+                     "3", "--quiet", "--threads", "1"]) == 0
+    ev = out / "eval_test_mesh"
+    for name in ("eval.csv", "eval.json", "mse_vs_context.png", "error_over_time.png", "prediction_C4.png"):
+        assert (ev / name).stat().st_size > 0, name
+    from ltsgns_pyro.evaluate import read_rows
+
+    rows = read_rows(ev / "eval.csv")
+    assert [(r["method"], r["context_size"]) for r in rows] == [
+        ("ltsgns", 1), ("nothing_moves", 1), ("ltsgns", 4), ("nothing_moves", 4)
+    ]
+    assert all(r["num_trajectories"] == 2 for r in rows)
+    assert 0 <= rows[0]["coverage90"] <= 1 and rows[0]["inference_s_per_task"] > 0
+    assert rows[1]["rollout_mse"] == rows[3]["rollout_mse"]  # nothing moves ignores the context
+
+
+def test_reduced_main_job(tmp_path):
+    line = main_job(tmp_path, cfg=replace(MICRO, train=replace(MICRO.train, epochs=2)), sizes=(2, 1, 2),
+                    contexts=(1, 3), progress=False)
+    m = re.fullmatch(r"rollout_mse_c3=(\S+) nothing_moves_mse=(\S+) ratio=(\S+) minutes=(\S+)", line)
+    assert m, line
+    mse, ref, ratio = float(m[1]), float(m[2]), float(m[3])
+    assert mse > 0 and ref > 0 and ratio == pytest.approx(ref / mse, rel=1e-2)
+    report = (tmp_path / "report.md").read_text()
+    assert "| nothing_moves | 3 |" in report and "| ltsgns | 1 |" in report
+    assert "mse_vs_context.png" in report and (tmp_path / "eval" / "mse_vs_context.png").exists()
