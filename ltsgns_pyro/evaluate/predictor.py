@@ -50,6 +50,23 @@ class Predictor(Protocol):
     def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction: ...
 
 
+def fast_target(model: LTSGNS, batch: TaskBatch, sigma: float, encoding: object | None = None):
+    """``z -> log p̃(z)`` as ``model.target(batch, sigma)``, taking z on the CPU (the guide's side) to the model's
+    device and back; ``encoding`` (detached here, so ∇_z never reaches θ) may be reused from the caller."""
+    if encoding is None:
+        with torch.no_grad():
+            encoding = model.encode(batch)
+    enc = type(encoding)(*(x.detach() for x in encoding))
+    prior = model.prior()
+    p = next(model.parameters())
+
+    def log_p_tilde(z: torch.Tensor) -> torch.Tensor:
+        zz = z.to(device=p.device, dtype=p.dtype)
+        return (prior.log_prob(zz) + model.log_likelihood(batch, zz, enc, sigma)).cpu()
+
+    return log_p_tilde
+
+
 class NothingMovesPredictor:
     """The anchor state held at every step ("nothing moves")."""
 
@@ -97,7 +114,7 @@ class LTSGNSPredictor:
         ids = batch.task_ids.cpu()
         self.guide.reset_from_prior(ids)
         if self.iters and batch.context_size:
-            self.guide.update(num_iters=self.iters, task_ids=ids, target=self.model.target(batch, self.sigma))
+            self.guide.update(num_iters=self.iters, task_ids=ids, target=fast_target(self.model, batch, self.sigma))
         return time.perf_counter() - t0
 
     def _z(self, n: int, batch: TaskBatch, stream: int) -> torch.Tensor:
@@ -107,6 +124,7 @@ class LTSGNSPredictor:
         return self.guide.sample_latent(n, ids, g).to(device=p.device, dtype=p.dtype)
 
     def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction:
+        batch = batch.to(next(self.model.parameters()).device)
         inference_s = self.infer(batch)
         with torch.no_grad():
             t0 = time.perf_counter()

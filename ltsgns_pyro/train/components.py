@@ -15,6 +15,7 @@ import torch
 from inference import GMMGuide, SemtruxConfig
 from ltsgns_pyro.data.hdf5 import TrajectoryFile
 from ltsgns_pyro.data.tasks import TaskBatch, TaskSet
+from ltsgns_pyro.evaluate.predictor import fast_target
 from ltsgns_pyro.graph import AnchorGraphBuilder
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.train.config import RunConfig
@@ -26,7 +27,7 @@ __all__ = [
     "TaskSet",
     "build_model",
     "data_fingerprint",
-    "detached_target",
+    "fast_target",
     "load_tasks",
     "semtrux_config",
     "split_path",
@@ -80,17 +81,3 @@ def semtrux_config(
     return SemtruxConfig.variant(
         variant, num_components=num_components, dim=dim, samples_per_component=samples, **extra
     )
-
-
-def detached_target(model: LTSGNS, batch: TaskBatch, encoding: object, sigma: float):
-    """``z -> log p̃(z)`` like ``model.target(batch, sigma)`` but reusing an encoding computed for the θ step
-    (detached, so SEMTRUX's ∇_z never reaches θ): one encoder pass per training step instead of two."""
-    enc = type(encoding)(*(x.detach() for x in encoding))
-    prior = model.prior()
-    p = next(model.parameters())
-
-    def log_p_tilde(z: torch.Tensor) -> torch.Tensor:
-        zz = z.to(device=p.device, dtype=p.dtype)
-        return (prior.log_prob(zz) + model.log_likelihood(batch, zz, enc, sigma)).cpu()
-
-    return log_p_tilde

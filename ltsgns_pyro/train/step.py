@@ -25,7 +25,7 @@ import torch
 from pyro import poutine
 from pyro.infer import Trace_ELBO
 
-from ltsgns_pyro.train.components import LTSGNS, GMMGuide, TaskBatch, detached_target
+from ltsgns_pyro.train.components import LTSGNS, GMMGuide, TaskBatch, fast_target
 from ltsgns_pyro.train.config import TrainConfig
 
 
@@ -73,10 +73,9 @@ def theta_step(
     t0 = time.perf_counter()
     ids = batch.task_ids.cpu()
     encoding = model.encode(batch) if cfg.theta_step == "manual" else None
-    target = (
-        detached_target(model, batch, encoding, cfg.sigma_infer)
-        if encoding is not None
-        else model.target(batch, cfg.sigma_infer)
+    # manual: SEMTRUX reuses the θ step's encoder output (detached); svi: the model's own fast target
+    target = fast_target(model, batch, cfg.sigma_infer, encoding) if encoding is not None else model.target(
+        batch, cfg.sigma_infer
     )
     res = guide.update(num_iters=cfg.semtrux_iters, task_ids=ids, target=target)
     t1 = time.perf_counter()
@@ -95,7 +94,7 @@ def theta_step(
         with guide.select(ids):
             loss = elbo_fn.differentiable_loss(scaled, guide, batch) / batch.num_tasks
     if not torch.isfinite(loss):
-        raise DivergenceError(f"step {step}: θ loss is {float(loss)} (NaN/Inf); parameters not updated")
+        raise DivergenceError(f"step {step}: θ loss is {float(loss.detach())} (NaN/Inf); parameters not updated")
     loss.backward()
     params = [p for p in model.parameters() if p.grad is not None]
     clip = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
