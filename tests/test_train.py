@@ -99,6 +99,8 @@ def test_sigkilled_run_resumes_bit_identical(data_dir, tmp_path):
     strip = lambda p: [ln.rsplit(",", 3)[0] for ln in p.read_text().splitlines()]  # noqa: E731 - drop timings
     assert strip(ref / "metrics.csv") == strip(run / "metrics.csv")
     assert len(strip(run / "metrics.csv")) == 10
+    vstrip = lambda p: [ln.rsplit(",", 2)[0] for ln in p.read_text().splitlines()]  # noqa: E731
+    assert vstrip(ref / "validation.csv") == vstrip(run / "validation.csv") and len(vstrip(ref / "validation.csv")) == 4
 
 
 def test_checkpoint_from_other_config_or_data_is_refused(data_dir, tmp_path):

@@ -173,7 +173,8 @@ def train(
     tmp.write_text(cfg.to_toml())
     os.replace(tmp, out / "config.toml")
     metrics = _CSV(out / "metrics.csv", METRICS, (lambda r: int(r["step"]) <= step) if ck else None)
-    vlog = _CSV(out / "validation.csv", VALIDATION, (lambda r: int(r["step"]) <= step) if ck else None)
+    # validation rows are written after `epoch` is counted complete: keep those of completed epochs only
+    vlog = _CSV(out / "validation.csv", VALIDATION, (lambda r: int(r["epoch"]) <= epoch) if ck else None)
     t = cfg.train
     total = t.epochs * t.batches_per_epoch if t.batches_per_epoch else None
     bar = tqdm(total=total, initial=step if total else 0, desc="train", unit="step", disable=not progress)
