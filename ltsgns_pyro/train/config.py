@@ -338,7 +338,7 @@ def _tiny() -> RunConfig:
         model=ModelConfig(latent=32, num_blocks=2, repeats=1, decoder_hidden=32, num_basis=10, sigma=0.01),
         data=DataConfig(task="plate", num_anchors=3, batch_cost=20.0, max_val_trajectories=4),
         train=TrainConfig(
-            epochs=10, batches_per_epoch=40, lr=2e-3, samples_per_component=10, semtrux_variant="SEMTRUX",
+            epochs=25, batches_per_epoch=40, lr=2e-3, samples_per_component=10, semtrux_variant="SEMTRUX",
             semtrux_iters=3, kl_bound=0.05, validate_every=5, val_iters=30,
         ),
         eval=EvalConfig(iters=60, samples_per_component=10, contexts=(1, 5, 10)),
