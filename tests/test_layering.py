@@ -8,6 +8,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+_BELOW_MODELS = {
+    "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"
+}
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
     "scenes": set(),
@@ -22,7 +25,9 @@ ALLOWED = {
     "loader": {"lazy_tasks", "tasks", "graph", "data", "families", "scenes"},
     "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
     "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
-    "cli": {"baselines", "model", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"},
+    "evaluate": {"baselines", *_BELOW_MODELS},
+    "train": {"evaluate", "baselines", *_BELOW_MODELS},
+    "cli": {"train", "evaluate", "baselines", *_BELOW_MODELS},
 }
 
 
