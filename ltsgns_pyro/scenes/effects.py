@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+import scipy.sparse as sp
 
 from .elasticity import _polar_3d
 from .elements import element_model
@@ -74,6 +75,11 @@ class Elasticity(Effect):
         super().__init__(scene, ctx)
         self.model = element_model(scene.nodes, scene.cells, scene.youngs_modulus, scene.poisson_ratio)
         ctx.has_elasticity = True
+        cells = self.model.cells
+        ne, a = cells.shape
+        # node-element incidence: Σ of the rotations of a node's elements as one sparse product
+        self._incidence = sp.csr_matrix((np.ones(cells.size), (cells.ravel(), np.repeat(np.arange(ne), a))),
+                                        shape=(ctx.num_nodes, ne))
 
     def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
         fe, R = self.model.forces_and_rotations(x.reshape(-1, ctx.dim))
@@ -81,9 +87,7 @@ class Elasticity(Effect):
         kv = ctx.pattern.matvec(kdata, v)
         ctx.k_elastic, ctx.k_elastic_v = kdata, kv
         if ctx.dim == 3:  # per-node rotations for the corotated preconditioner (solver.py)
-            acc = np.zeros((ctx.num_nodes, 9))
-            np.add.at(acc, self.model.cells.ravel(), np.repeat(R.reshape(-1, 9), self.model.cells.shape[1], axis=0))
-            ctx.node_rotations = _polar_3d(acc.reshape(-1, 3, 3))
+            ctx.node_rotations = _polar_3d((self._incidence @ R.reshape(-1, 9)).reshape(-1, 3, 3))
         A += (h * h) * kdata
         rhs += h * ctx.pattern.scatter(fe) - (h * h) * kv
 

@@ -20,6 +20,7 @@ positions finite.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from math import comb
 
 import numpy as np
 
@@ -32,6 +33,10 @@ from .solver import StepSolver
 from .system import Pattern, SystemContext
 
 MAX_CONTACT_ITERATIONS = 30
+# Degree of the polynomial extrapolation of Δv giving CG's initial guess. Measured on tissue seed 1
+# (100 frames, 206 solves): CG iterations 1562 with the preconditioner's guess, 1013 / 714 / 515 / 470
+# with degree 1 / 2 / 3 / 4; the solution is the same to the CG tolerance (max diff ~1e-12 of the motion).
+WARM_START_ORDER = 4
 
 
 @dataclass
@@ -91,7 +96,12 @@ class Simulator:
         auto = int(np.floor(travel / (0.25 * self.ctx.min_edge))) + 1
         self.substeps = int(scene.substeps) if scene.substeps is not None else max(auto, int(scene.min_substeps))
         self.solver = StepSolver()
+        self.warm_start = True  # CG initial guess extrapolated from earlier sub-steps' Δv (see _guess)
+        self.warm_start_order = WARM_START_ORDER
+        self._history: list[np.ndarray] = []  # Δv on the free DOFs of the latest sub-steps of length _history_h
+        self._history_h: float | None = None
         self.contact_iterations = 0
+        self.last_min_jacobian = np.inf
         self.x = nodes.ravel().copy()
         self.v = np.zeros_like(self.x)
         self.t = 0.0
@@ -114,8 +124,9 @@ class Simulator:
         dv = np.zeros_like(x)
         for e, dofs in zip(self._constraints, self._cdofs, strict=True):
             dv[dofs] = (e.target(t1).ravel() - x[dofs]) / h - v[dofs]
+        guess = self._guess(h)
         if not self._iterative:
-            dv[self.free] = self._solve(A, rhs, dv, h, reuse=True)
+            dv[self.free] = self._solve(A, rhs, dv, h, reuse=True, x0=guess)
         else:
             for e in self._iterative:
                 e.begin_step(x, v, h, t1)
@@ -123,7 +134,8 @@ class Simulator:
                 Ai, rhsi = A.copy(), rhs.copy()
                 for e in self._iterative:
                     e.assemble(self.ctx, x, v, t1, h, Ai, rhsi)
-                dv[self.free] = self._solve(Ai, rhsi, dv, h, reuse=True)
+                dv[self.free] = self._solve(Ai, rhsi, dv, h, reuse=True, x0=guess)
+                guess = dv[self.free]  # the next contact iteration starts from this one's solution
                 self.contact_iterations += 1
                 v1 = v + dv
                 if not any([e.refine(x + h * v1, v1, t1, h) for e in self._iterative]):
@@ -131,9 +143,29 @@ class Simulator:
         v += dv
         x += h * v
         self.t = t1
-        self.check(frame)
+        self._remember(h, dv[self.free])
+        self.last_min_jacobian = self.check(frame)
 
-    def _solve(self, A: np.ndarray, rhs: np.ndarray, dv: np.ndarray, h: float, reuse: bool) -> np.ndarray:
+    def _guess(self, h: float) -> np.ndarray | None:
+        """Initial CG guess for this sub-step's ``Δv_f``: the polynomial of degree ``k − 1`` through the last
+        ``k ≤ warm_start_order + 1`` sub-steps of the same length, evaluated one step ahead
+        (``Σ_j (−1)^{j+1} C(k, j) Δv_{n−j}``: ``2Δv₁ − Δv₂`` for ``k = 2``); ``None`` (the preconditioner's
+        guess) after a change of step length or when disabled. Only CG's starting point: the stopping test
+        ``‖b − A x‖ ≤ rtol ‖b‖`` is unchanged, so the solution changes only within the solver tolerance."""
+        if not self.warm_start or self._history_h != h or not self._history:
+            return None
+        hist = self._history
+        k = min(len(hist), self.warm_start_order + 1)  # polynomial of degree k-1 through the last k values
+        coef = [(-1) ** (j + 1) * comb(k, j) for j in range(1, k + 1)]
+        return sum(c * hist[-j] for j, c in enumerate(coef, start=1))
+
+    def _remember(self, h: float, dv_free: np.ndarray) -> None:
+        if self._history_h != h:
+            self._history, self._history_h = [], h
+        self._history = [*self._history[-self.warm_start_order:], dv_free.copy()]
+
+    def _solve(self, A: np.ndarray, rhs: np.ndarray, dv: np.ndarray, h: float, reuse: bool,
+               x0: np.ndarray | None = None) -> np.ndarray:
         """``Δv`` on the free DOFs: ``A_ff Δv_f = rhs_f − A_fk Δv_k``."""
         b = rhs[self.free]
         if self.kdofs.size:
@@ -143,7 +175,7 @@ class Simulator:
         rot = None
         if self.ctx.node_rotations is not None and reuse:
             rot = self.ctx.node_rotations[self.free[:: self.dim] // self.dim]
-        return self.solver.solve(self._ff, b, key=h, reuse=reuse, rot=rot)
+        return self.solver.solve(self._ff, b, key=h, reuse=reuse, rot=rot, x0=x0)
 
     def check(self, frame: int) -> float:
         """Raise :class:`SimulationError` naming seed, frame and element if any J ≤ 0 or any NaN."""
@@ -166,6 +198,7 @@ class Simulator:
         for _ in range(iterations):
             self.step(h, self.t, frame=0)
             self.v[:] = 0.0
+            self._history = []  # Newton increments, not a smooth sequence: no extrapolated guess
 
     def run(self, num_steps: int) -> SimulationResult:
         """Record ``num_steps`` frames after the current state."""
@@ -180,7 +213,7 @@ class Simulator:
         for f in range(1, num_steps + 1):
             for k in range(1, n + 1):
                 self.step(s, t0 + ((f - 1) * n + k) * s, frame=f)
-            jmin = min(jmin, self.check(f))
+            jmin = min(jmin, self.last_min_jacobian)  # the state the last sub-step checked
             pos[f] = self.positions()
             for e in self._tracked:
                 tracks[e.name].append(e.track(self.t))

@@ -23,6 +23,10 @@ from scipy.sparse.linalg import splu
 
 DIRECT_MAX_DOFS = 1500
 DENSE_MAX_DOFS = 400  # below this a dense Cholesky is faster than SuperLU (the plate: 144 free DOFs)
+# Refactorise once a solve needs more CG iterations than this. A float32 factorisation of the tissue
+# (5085 free DOFs) costs about as much as 40-60 preconditioned iterations, and the count grows by ~1 per
+# 10 sub-steps as the body rotates away from the factorised state; measured in benchmarks/bench_scenes.py.
+REFACTOR_ITER = 8
 
 
 def factorize(a: sp.csc_matrix):
@@ -33,8 +37,14 @@ def factorize(a: sp.csc_matrix):
 class StepSolver:
     """Solve ``A x = b`` for a sequence of slowly changing SPD matrices on one sparsity pattern."""
 
-    def __init__(self, rtol: float = 1e-8, max_iter: int = 25, direct_max_dofs: int = DIRECT_MAX_DOFS) -> None:
+    def __init__(self, rtol: float = 1e-8, max_iter: int = 25, direct_max_dofs: int = DIRECT_MAX_DOFS,
+                 refactor_iter: int | None = REFACTOR_ITER) -> None:
         self.rtol, self.max_iter, self.direct_max = float(rtol), int(max_iter), int(direct_max_dofs)
+        if refactor_iter is not None and not 0 < int(refactor_iter) <= self.max_iter:
+            raise ValueError(f"StepSolver: refactor_iter must lie in [1, max_iter={self.max_iter}], "
+                             f"got {refactor_iter}")
+        self.refactor_iter = None if refactor_iter is None else int(refactor_iter)
+        self._stale = False
         self._lu = None
         self._key: float | None = None
         self._rot: np.ndarray | None = None
@@ -45,29 +55,33 @@ class StepSolver:
         """Cache a single-precision factorisation of ``a`` as the preconditioner (1.5× faster than float64;
         CG in float64 still converges to ``rtol``)."""
         lu32 = factorize(a.astype(np.float32))
-        self._lu, self._key, self._rot = lu32, key, rot
+        self._lu, self._key, self._rot, self._stale = lu32, key, rot, False
         self.factorizations += 1
         return self._lu
 
     def solve(self, a: sp.csc_matrix, b: np.ndarray, key: float, reuse: bool = True,
-              rot: np.ndarray | None = None) -> np.ndarray:
+              rot: np.ndarray | None = None, x0: np.ndarray | None = None) -> np.ndarray:
         """Solution of ``a x = b``; ``key`` (the step length) invalidates the cached factorisation.
 
         ``rot [n, d, d]``: optional per-node rotations of the (whole-node) unknowns, for the corotated
-        preconditioner.
+        preconditioner. ``x0``: optional initial guess for CG (e.g. extrapolated from earlier sub-steps);
+        the stopping test ``‖b − a x‖ ≤ rtol ‖b‖`` does not depend on it.
         """
         if a.shape[0] <= DENSE_MAX_DOFS:
             return sla.cho_solve(sla.cho_factor(a.toarray(), check_finite=False), b, check_finite=False)
         if not reuse or a.shape[0] <= self.direct_max:
             return factorize(a).solve(b)
-        if self._lu is None or self._key != key:
+        if self._lu is None or self._key != key or self._stale:
             self._factor(a, key, rot)
-        x, ok = self._pcg(a, b, rot)
+        start = self.cg_iterations
+        x, ok = self._pcg(a, b, rot, x0)
         if not ok:  # stale preconditioner: refactorise and iterate again; float64 direct solve as last resort
             self._factor(a, key, rot)
-            x, ok = self._pcg(a, b, rot)
+            x, ok = self._pcg(a, b, rot, x0)
             if not ok:
                 x = factorize(a).solve(b)
+        # the preconditioner has drifted: refactorise before the next solve (amortised, see REFACTOR_ITER)
+        self._stale = self.refactor_iter is not None and self.cg_iterations - start > self.refactor_iter
         return x
 
     def _preconditioner(self, rot: np.ndarray | None):
@@ -88,13 +102,14 @@ class StepSolver:
 
         return apply
 
-    def _pcg(self, a: sp.csc_matrix, b: np.ndarray, rot: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+    def _pcg(self, a: sp.csc_matrix, b: np.ndarray, rot: np.ndarray | None = None,
+             x0: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
         """Conjugate gradients preconditioned with the cached factorisation; ``(x, converged)``."""
         lu = self._preconditioner(rot)
         bn = np.linalg.norm(b)
         if bn == 0.0:
             return np.zeros_like(b), True
-        x = lu(b)
+        x = lu(b) if x0 is None else np.array(x0, dtype=np.float64)
         r = b - a @ x
         z = lu(r)
         p = z.copy()
