@@ -141,3 +141,18 @@ def test_p2_lumped_mass_is_positive_and_conserves_mass():
     model = CorotationalP2.build(nodes, cells, 1.0, 0.3)
     m = np.bincount(model.cells.ravel(), weights=(model.volume[:, None] * model.lumped_mass_shares()).ravel())
     assert m.min() > 0 and m.sum() == pytest.approx(0.8)
+
+
+def test_p2_kronecker_tangents_match_the_element_blocks():
+    """``stiffness_rotated`` (the integrator's fast path, ``((i,l),(a,b))`` order) holds the same numbers as
+    ``stiffness_blocks`` for distinct random element rotations."""
+    nodes, cells = tet_slab_p2(2, 2, 1, 1.0, 1.0, 0.3)
+    model = CorotationalP2.build(nodes, cells, 3.0, 0.3)
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(model.cells.shape[0], 3, 3)))
+    R = q * np.sign(np.linalg.det(q))[:, None, None]
+    ne = R.shape[0]
+    kron = model.stiffness_rotated(R).reshape(ne, 3, 3, 10, 10).transpose(0, 3, 1, 4, 2).reshape(ne, 30, 30)
+    blocks = model.stiffness_blocks(R)
+    np.testing.assert_allclose(kron, blocks, atol=1e-13 * np.abs(blocks).max())
+    assert np.abs(blocks - model.stiffness_blocks(None)).max() > 1e-3 * np.abs(blocks).max()  # R matters

@@ -80,10 +80,19 @@ class Elasticity(Effect):
         # node-element incidence: Σ of the rotations of a node's elements as one sparse product
         self._incidence = sp.csr_matrix((np.ones(cells.size), (cells.ravel(), np.repeat(np.arange(ne), a))),
                                         shape=(ctx.num_nodes, ne))
+        self._kron_scatter = None
+        if hasattr(self.model, "stiffness_rotated"):  # P2: tangents in ((i,l),(a,b)) order, scattered as a CSR product
+            d = ctx.dim
+            dest = ctx.pattern.map.reshape(ne, a, d, a, d).transpose(0, 2, 4, 1, 3).ravel()
+            self._kron_scatter = sp.csr_matrix((np.ones(dest.size), (dest, np.arange(dest.size))),
+                                               shape=(ctx.pattern.nnz, dest.size))
 
     def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
         fe, R = self.model.forces_and_rotations(x.reshape(-1, ctx.dim))
-        kdata = ctx.pattern.assemble(self.model.stiffness_blocks(R))
+        if self._kron_scatter is not None:
+            kdata = self._kron_scatter @ self.model.stiffness_rotated(R).ravel()
+        else:
+            kdata = ctx.pattern.assemble(self.model.stiffness_blocks(R))
         kv = ctx.pattern.matvec(kdata, v)
         ctx.k_elastic, ctx.k_elastic_v = kdata, kv
         if ctx.dim == 3:  # per-node rotations for the corotated preconditioner (solver.py)

@@ -111,19 +111,22 @@ class StepSolver:
             return np.zeros_like(b), True
         x = lu(b) if x0 is None else np.array(x0, dtype=np.float64)
         r = b - a @ x
+        tol = self.rtol * bn
+        if np.linalg.norm(r) <= tol:
+            return x, True
         z = lu(r)
         p = z.copy()
         rz = r @ z
         for _ in range(self.max_iter):
-            if np.linalg.norm(r) <= self.rtol * bn:
-                return x, True
             ap = a @ p
             alpha = rz / (p @ ap)
             x += alpha * p
             r -= alpha * ap
             self.cg_iterations += 1
+            if np.linalg.norm(r) <= tol:  # test before preconditioning: the converged step needs no solve
+                return x, True
             z = lu(r)
             rz_new = r @ z
             p = z + (rz_new / rz) * p
             rz = rz_new
-        return x, bool(np.linalg.norm(r) <= self.rtol * bn)
+        return x, False
