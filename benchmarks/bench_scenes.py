@@ -1,7 +1,10 @@
 """Benchmark the ground-truth scene generators (SPEC §1, issue 2).
 
-Times one trajectory per seed for each task, and a plate scene with vs without its contact effect (the
-same scene minus ``disk_contact``, same sub-steps). Timing is printed, never asserted. The last line is
+Times one trajectory per seed for each task, a tissue trajectory with the current linear-solver policy
+(extrapolated CG initial guess, refactorisation when CG slows down) against the issue-7 policy in the same
+process (with the accuracy check: max position difference relative to the largest displacement), and a
+plate scene with vs without its contact effect (the same scene minus ``disk_contact``, same sub-steps).
+Timing is printed, never asserted. The last line is
 exactly ``plate_s_per_traj=X tissue_s_per_traj=Y contact_share=Z`` with
 ``Z = (t_with − t_without) / t_without``.
 
@@ -19,6 +22,8 @@ import numpy as np
 
 from ltsgns_pyro.scenes import GENERATORS, Simulator, build_plate_scene
 from ltsgns_pyro.scenes.plate import PLATE_STEPS
+from ltsgns_pyro.scenes.solver import REFACTOR_ITER
+from ltsgns_pyro.scenes.tissue import SETTLE_ITERATIONS, TISSUE_STEPS, build_tissue_scene
 
 
 def time_generator(task: str, seeds: range) -> np.ndarray:
@@ -46,6 +51,22 @@ def time_contact(seeds: range, repeats: int) -> tuple[float, float]:
     return float(np.median(with_c)), float(np.median(without_c))
 
 
+def time_tissue_solver(seed: int) -> dict[str, tuple[float, int, int, np.ndarray]]:
+    """One tissue trajectory with the current CG policy and with the issue-7 policy (no initial guess,
+    refactorise only when CG fails): ``{label: (seconds, CG iterations, factorisations, positions)}``,
+    same process, alternating (the element kernels are the current ones in both)."""
+    out = {}
+    for label, warm, refactor in (("issue-7 policy", False, None), ("current", True, REFACTOR_ITER)):
+        scene, _ = build_tissue_scene(seed)
+        t0 = time.perf_counter()
+        sim = Simulator(scene)
+        sim.warm_start, sim.solver.refactor_iter = warm, refactor
+        sim.settle(SETTLE_ITERATIONS)
+        pos = sim.run(TISSUE_STEPS).positions
+        out[label] = (time.perf_counter() - t0, sim.solver.cg_iterations, sim.solver.factorizations, pos)
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few seeds, finishes within ~60 s")
@@ -58,6 +79,12 @@ def main(argv: list[str] | None = None) -> None:
     rows.append(("plate", plate))
     tissue = time_generator("tissue", range(1, 1 + n_tissue))
     rows.append(("tissue", tissue))
+    policies = time_tissue_solver(1)
+    (t_old, it_old, f_old, p_old), (t_new, it_new, f_new, p_new) = policies.values()
+    diff = np.abs(p_new - p_old).max() / np.abs(p_old - p_old[0]).max()
+    for label, (t, it, nf, _) in policies.items():
+        print(f"tissue seed 1, {label:<15}{t:8.3f} s  {it:5d} CG iterations  {nf:3d} factorisations")
+    print(f"tissue CG policy speed-up {t_old / t_new:.2f}x; max |x_new - x_old| / max displacement = {diff:.2e}")
     t_with, t_without = time_contact(range(100, 100 + max(2, n_plate // 2)), repeats)
     share = (t_with - t_without) / t_without
     print(f"{'task':<8}{'n':>4}{'mean s':>10}{'min s':>10}{'max s':>10}{'dataset (2 workers)':>22}")

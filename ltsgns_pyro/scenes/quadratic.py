@@ -62,6 +62,7 @@ class CorotationalP2:
     lam: float
     mu: float
     _k0_kron: np.ndarray | None = field(default=None, repr=False)  # K₀ as [Ne, (j,k), (a,b)], see below
+    _grads_all: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def build(cls, nodes: np.ndarray, cells: np.ndarray, youngs_modulus: float, poisson_ratio: float):
@@ -108,9 +109,12 @@ class CorotationalP2:
 
     def jacobians(self, x: np.ndarray) -> np.ndarray:
         """Smallest ``det F`` per element over the 4 quadrature points, the 4 corners and the centroid."""
-        xe = np.swapaxes(x[self.cells], 1, 2)
-        pts = [self.grads_c, *self.grads_q, *self.grads_v]
-        return np.min([_det(np.matmul(xe, g)) for g in pts], axis=0)
+        if self._grads_all is None:  # the 9 points' gradients side by side: one product gives all F
+            self._grads_all = np.concatenate([self.grads_c, *self.grads_q, *self.grads_v], axis=2)  # [Ne, 10, 27]
+        ne = self.cells.shape[0]
+        F = np.matmul(np.swapaxes(x[self.cells], 1, 2), self._grads_all)  # [Ne, 3, (p, j)]
+        F = F.reshape(ne, 3, 9, 3).transpose(0, 2, 1, 3).reshape(ne * 9, 3, 3)
+        return _det(F).reshape(ne, 9).min(axis=1)
 
     def lumped_mass_shares(self) -> np.ndarray:
         """``[Ne, 10]`` fraction of each element's mass given to each node (HRZ lumping)."""
