@@ -29,9 +29,10 @@ import torch  # noqa: E402
 
 from ltsgns_pyro.baselines import MeshStepModel, MGNConfig, TrajectoryTensors, rollout  # noqa: E402
 from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
+from ltsgns_pyro.families import family  # noqa: E402
 from ltsgns_pyro.graph import AnchorGraphBuilder  # noqa: E402
 from ltsgns_pyro.model import LTSGNS, ModelConfig  # noqa: E402
-from ltsgns_pyro.scenes import GENERATORS, SimulationError  # noqa: E402
+from ltsgns_pyro.scenes import SimulationError  # noqa: E402
 from ltsgns_pyro.tasks import TaskSet  # noqa: E402
 
 
@@ -41,7 +42,7 @@ def simulate(task: str, count: int) -> tuple[list, float]:
     while len(trajs) < count:
         t0 = time.perf_counter()
         try:
-            tr = GENERATORS[task](seed=1000 + seed, nu="discrete")
+            tr = family(task).generator(seed=1000 + seed, nu="discrete")
         except SimulationError:
             seed += 1
             continue
@@ -72,9 +73,9 @@ def bench_task(task: str, batch: int, repeats: int, device: str) -> dict[str, fl
     torch.manual_seed(0)
     tr0 = trajs[0]
     steps = tr0.num_steps
-    # LTS-GNS (paper sizes: 5 blocks x 2 repeats, decoder 128 plate / 256 tissue)
+    # LTS-GNS (paper sizes: 5 blocks x 2 repeats; the family preset gives decoder 128 plate / 256 tissue)
     tasks = TaskSet(trajs, AnchorGraphBuilder.for_task(task, tr0.dim))
-    lts = LTSGNS(tasks.graphs.spec, ModelConfig(decoder_hidden=128 if task == "plate" else 256)).to(device).eval()
+    lts = LTSGNS(tasks.graphs.spec, ModelConfig.for_family(task)).to(device).eval()
     tb = tasks.make_batch(range(batch), [0] * batch, np.zeros((batch, 0), dtype=np.int64)).to(device)
     z = torch.zeros(batch, lts.config.z_dim, device=device)
     frames = torch.arange(steps + 1, device=device)

@@ -17,12 +17,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from ltsgns_pyro.scenes import GENERATORS, Simulator, build_plate_scene
+from ltsgns_pyro.families import family
+from ltsgns_pyro.scenes import Simulator, build_plate_scene
 from ltsgns_pyro.scenes.plate import PLATE_STEPS
 
 
 def time_generator(task: str, seeds: range) -> np.ndarray:
-    gen = GENERATORS[task]
+    gen = family(task).generator
     out = []
     for s in seeds:
         t0 = time.perf_counter()
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     n_plate, n_tissue, repeats = (6, 1, 2) if args.quick else (30, 10, 3)
     print(f"load average at start (1/5/15 min): {os.getloadavg()} on {os.cpu_count()} cores")
-    GENERATORS["plate"](0)  # warm-up (imports, caches)
+    family("plate").generator(0)  # warm-up (imports, caches)
     rows = []
     plate = time_generator("plate", range(1, 1 + n_plate))
     rows.append(("plate", plate))

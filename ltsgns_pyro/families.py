@@ -14,6 +14,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from ltsgns_pyro.scenes import generate_plate, generate_tissue
+from ltsgns_pyro.scenes.plate import NU_RANGE
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
 
@@ -52,6 +53,8 @@ class TaskFamily:
         surface: mesh nodes compared with point clouds: ``"outline"`` (boundary nodes of a 2D mesh) or
             ``"all"`` (every recorded node, e.g. a recorded 3D surface).
         sigma: observation noise of the likelihood used for inference.
+        nu_range: the range of Poisson's ratio ν in the family's data (``nu="uniform"`` draws from it);
+            MGN(M) maps ν from it to [-1, 1].
         model_preset: overrides of ``ltsgns_pyro.model.ModelConfig`` fields for this family.
     """
 
@@ -66,6 +69,7 @@ class TaskFamily:
     collider_occludes: bool
     surface: Literal["outline", "all"]
     sigma: float = 0.01
+    nu_range: tuple[float, float] = NU_RANGE
     model_preset: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -75,6 +79,8 @@ class TaskFamily:
             raise ValueError(f"TaskFamily.surface: expected 'outline' or 'all', got {self.surface!r}")
         if len(self.default_splits) != 3 or min(self.default_splits) < 0:
             raise ValueError(f"TaskFamily.default_splits: expected three sizes >= 0, got {self.default_splits}")
+        if len(self.nu_range) != 2 or not self.nu_range[0] < self.nu_range[1]:
+            raise ValueError(f"TaskFamily.nu_range: expected (low, high) with low < high, got {self.nu_range}")
         if self.points_per_cloud < 1 or self.sigma <= 0:
             raise ValueError(f"TaskFamily {self.name!r}: points_per_cloud and sigma must be positive")
         object.__setattr__(self, "model_preset", MappingProxyType(dict(self.model_preset)))
@@ -106,6 +112,7 @@ FAMILIES: dict[str, TaskFamily] = {
             points_per_cloud=850,
             collider_occludes=False,
             surface="all",
+            model_preset={"decoder_hidden": 256},  # paper App. table / SPEC §4: decoder width 256 for tissue
         ),
     )
 }

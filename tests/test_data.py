@@ -128,13 +128,15 @@ def test_point_cloud_2d_lies_on_outline_and_is_seeded():
     pos, faces, _ = grid_mesh(5)
     be = boundary_edges(faces)
     assert len(be) == 16
-    pc = sample_point_cloud(pos, faces, seed=3)
+    pc = sample_point_cloud(pos, faces, num_points=600, seed=3)
     assert pc.shape == (600, 2)
     assert np.allclose(np.abs(pc).max(1), 1.0)  # every point on the square's outline
-    np.testing.assert_array_equal(pc, sample_point_cloud(pos, faces, seed=3))
-    occl = sample_point_cloud(pos, faces, seed=3, collider_center=np.array([0.0, 1.0]), collider_radius=0.5)
+    np.testing.assert_array_equal(pc, sample_point_cloud(pos, faces, num_points=600, seed=3))
+    occl = sample_point_cloud(
+        pos, faces, num_points=600, seed=3, collider_center=np.array([0.0, 1.0]), collider_radius=0.5
+    )
     assert occl.shape == (600, 2) and (np.linalg.norm(occl - [0, 1], axis=1) > 0.5).all()
-    noisy = sample_point_cloud(pos, faces, seed=3, noise_std=0.01)
+    noisy = sample_point_cloud(pos, faces, num_points=600, seed=3, noise_std=0.01)
     assert 0.003 < np.abs(noisy - pc).std() < 0.03
 
 
@@ -144,7 +146,7 @@ def test_point_cloud_3d_visible_side():
     pc = sample_point_cloud(pos3, faces, num_points=850, seed=0)
     assert pc.shape == (850, 3) and np.allclose(pc[:, 2], 0) and np.abs(pc[:, :2]).max() <= 1
     with pytest.raises(ValueError, match="positions: contains NaN"):
-        sample_point_cloud(pos3 * np.nan, faces)
+        sample_point_cloud(pos3 * np.nan, faces, num_points=850)
 
 
 def test_export_xdmf_readable(tmp_path):

@@ -6,8 +6,6 @@ import numpy as np
 import pytest
 
 from ltsgns_pyro.scenes import (
-    DEFAULT_SPLITS,
-    GENERATORS,
     CorotationalP1,
     DiskContact,
     EffectSpec,
@@ -51,11 +49,6 @@ def disk_gaps(traj) -> np.ndarray:
     segs = boundary_segments(traj.faces, 2)
     return np.stack([segment_gaps(x, segs, c, traj.params["collider_radius"])[0]
                      for x, c in zip(traj.mesh_pos, traj.collider_pos[:, 0], strict=True)])
-
-
-def test_registry_and_splits():
-    assert set(GENERATORS) == {"plate", "tissue"}
-    assert DEFAULT_SPLITS == {"plate": (675, 135, 135), "tissue": (600, 120, 120)}
 
 
 def test_plate_trajectory_shapes_and_validity(plate):

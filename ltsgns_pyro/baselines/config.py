@@ -1,10 +1,11 @@
 """Typed, frozen configuration of the baselines and their named presets (SPEC §7; paper App. Table).
 
-A preset is ``"{method}-{task}-{size}"`` with method ``mgn | mgn-m | mgn-mp``, task ``plate | tissue``
-and size:
+A preset is ``"{method}-{task}-{size}"`` with method ``mgn | mgn-m | mgn-mp``, task a registered family
+(``ltsgns_pyro.families``: ``plate | tissue``) and size:
 
 * ``paper``: the paper's table — latent 128, 5 message-passing blocks (MGN: 1 repeat; MGN(MP), the
-  LTS-GNS network: 2 repeats, decoder 128 plate / 256 tissue), Adam lr 5e-4, 500 batches × 1000 epochs =
+  LTS-GNS network: 2 repeats, the family's decoder width via ``ModelConfig.for_family``: 128 plate / 256
+  tissue), Adam lr 5e-4, 500 batches × 1000 epochs =
   500 000 optimiser steps, input noise σ = 0.01 (MGN). The table gives no MGN batch size; we use 32
   one-step pairs (MGN) and 16 / 32 whole-future tasks (MGN(MP), plate / tissue). MGN normalisers freeze
   after 10⁶ updates (MeshGraphNets' default).
@@ -20,10 +21,10 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from ltsgns_pyro.baselines.mesh_model import MGNConfig
+from ltsgns_pyro.families import FAMILIES
 from ltsgns_pyro.model import ModelConfig
 
 METHODS = ("mgn", "mgn-m", "mgn-mp")
-TASKS = ("plate", "tissue")
 SIZES = ("paper", "cpu", "tiny")
 
 
@@ -33,7 +34,7 @@ class BaselineConfig:
 
     Attributes:
         method: ``"mgn"``, ``"mgn-m"`` (MGN with ν; requires ``mgn.use_material``) or ``"mgn-mp"``.
-        task: ``"plate"`` or ``"tissue"``.
+        task: a registered task family (``ltsgns_pyro.families.FAMILIES``).
         mgn: the step model (methods ``mgn``, ``mgn-m``).
         mp: the LTS-GNS network used with z ≡ 0 (method ``mgn-mp``).
         lr: Adam learning rate.
@@ -62,8 +63,8 @@ class BaselineConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"BaselineConfig.method: expected one of {METHODS}, got {self.method!r}")
-        if self.task not in TASKS:
-            raise ValueError(f"BaselineConfig.task: expected one of {TASKS}, got {self.task!r}")
+        if self.task not in FAMILIES:
+            raise ValueError(f"BaselineConfig.task: expected one of {tuple(FAMILIES)}, got {self.task!r}")
         if (self.method == "mgn-m") != self.mgn.use_material:
             raise ValueError(
                 f"BaselineConfig.mgn.use_material: must be {self.method == 'mgn-m'} for method {self.method!r}"
@@ -101,20 +102,19 @@ def preset(name: str) -> BaselineConfig:
     for method in sorted(METHODS, key=len, reverse=True):
         if name.startswith(method + "-"):
             rest = name[len(method) + 1 :].split("-")
-            if len(rest) == 2 and rest[0] in TASKS and rest[1] in SIZES:
+            if len(rest) == 2 and rest[0] in FAMILIES and rest[1] in SIZES:
                 return _preset(method, rest[0], rest[1])
     raise ValueError(f"preset: unknown baseline preset {name!r}; expected one of {preset_names()}")
 
 
 def preset_names() -> list[str]:
-    return [f"{m}-{t}-{s}" for m in METHODS for t in TASKS for s in SIZES]
+    return [f"{m}-{t}-{s}" for m in METHODS for t in FAMILIES for s in SIZES]
 
 
 def _preset(method: str, task: str, size: str) -> BaselineConfig:
     material = method == "mgn-m"
-    decoder = 128 if task == "plate" else 256
     mgn = MGNConfig(use_material=material)
-    mp = ModelConfig(latent=128, num_blocks=5, repeats=2, decoder_hidden=decoder)
+    mp = ModelConfig.for_family(task, latent=128, num_blocks=5, repeats=2)
     mp_batch = 16 if task == "plate" else 32
     cfg = BaselineConfig(
         method=method, task=task, mgn=mgn, mp=mp, num_steps=500_000,
@@ -129,7 +129,7 @@ def _preset(method: str, task: str, size: str) -> BaselineConfig:
         cfg = replace(
             cfg,
             mgn=replace(mgn, latent=32, num_blocks=2, decoder_hidden=32, decoder_layers=1, norm_max_updates=20),
-            mp=ModelConfig(latent=32, num_blocks=2, repeats=1, decoder_hidden=32),
+            mp=ModelConfig.for_family(task, latent=32, num_blocks=2, repeats=1, decoder_hidden=32),
             num_steps=60, batch_size=8, lr=1e-3, checkpoint_every=30, log_every=10,
         )
     return cfg

@@ -37,10 +37,8 @@ from torch import nn
 from ltsgns_pyro.baselines.core import EncodeProcessDecode
 from ltsgns_pyro.baselines.normalizer import OnlineNormalizer
 from ltsgns_pyro.baselines.states import MeshState
+from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import BatchGraphBuilder, Graph, GraphSpec
-
-#: Range of Poisson's ratio in the data (SPEC §1); MGN(M) maps it to [-1, 1].
-NU_RANGE = (-0.9, 0.49)
 
 
 @dataclass(frozen=True)
@@ -100,16 +98,26 @@ class MeshStepModel(nn.Module):
         spec: the task's graph spec; it must have ``world_edges=True`` (use :meth:`for_task`).
         edges: ``[E, 2]`` mesh edges; collider_faces: collider triangles (plate) or None.
         config: :class:`MGNConfig`.
+        nu_range: the data's range of Poisson's ratio (``TaskFamily.nu_range``), mapped to [-1, 1] as MGN(M)'s
+            material input; required with ``config.use_material`` (:meth:`for_task` passes the family's).
     """
 
     def __init__(
-        self, spec: GraphSpec, edges: np.ndarray, collider_faces: np.ndarray | None, config: MGNConfig | None = None
+        self,
+        spec: GraphSpec,
+        edges: np.ndarray,
+        collider_faces: np.ndarray | None,
+        config: MGNConfig | None = None,
+        nu_range: tuple[float, float] | None = None,
     ) -> None:
         super().__init__()
         if not spec.world_edges:
             raise ValueError("MeshStepModel: MGN needs world-space edge features: a GraphSpec with world_edges=True")
         self.spec, self.config = spec, config or MGNConfig()
         cfg = self.config
+        if cfg.use_material and nu_range is None:
+            raise ValueError("MeshStepModel.nu_range: MGN(M) (use_material) needs the family's ν range")
+        self.nu_range = None if nu_range is None else (float(nu_range[0]), float(nu_range[1]))
         self.builder = BatchGraphBuilder(spec, edges, collider_faces)
         self.node_dim = spec.node_dim + (spec.dim if cfg.velocity_input else 0) + (1 if cfg.use_material else 0)
         self.core = EncodeProcessDecode(
@@ -125,8 +133,9 @@ class MeshStepModel(nn.Module):
     def for_task(
         cls, task: str, dim: int, edges: np.ndarray, collider_faces: np.ndarray | None, config: MGNConfig | None = None
     ) -> MeshStepModel:
-        """The task's graph spec (SPEC §3 radius, collider edges) with world-space edge features."""
-        return cls(GraphSpec.for_task(task, dim, world_edges=True), edges, collider_faces, config)
+        """The task's graph spec (SPEC §3 radius, collider edges) with world-space edge features, and its ν range."""
+        spec = GraphSpec.for_task(task, dim, world_edges=True)
+        return cls(spec, edges, collider_faces, config, nu_range=family(task).nu_range)
 
     # ---- features -----------------------------------------------------------------------------------
     def graph(self, state: MeshState) -> tuple[Graph, torch.Tensor]:
@@ -141,7 +150,7 @@ class MeshStepModel(nn.Module):
             mesh_vel = state.pos - state.prev
             parts.append(torch.cat([mesh_vel, mesh_vel.new_zeros(b, per - n, d)], 1))
         if self.config.use_material:
-            lo, hi = NU_RANGE
+            lo, hi = self.nu_range
             nu = 2.0 * (state.nu.to(state.pos.dtype) - lo) / (hi - lo) - 1.0
             parts.append(nu.view(b, 1, 1).expand(b, per, 1))
         return g, torch.cat(parts, 2).reshape(b * per, -1)

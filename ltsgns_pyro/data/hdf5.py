@@ -42,6 +42,16 @@ class DatasetError(ValueError):
     """A data file is missing, truncated, foreign, of another schema version, or inconsistent."""
 
 
+def check_family(tr: Trajectory, task: str) -> None:
+    """The family check the simulator layer leaves to the data layer: ``tr`` is a trajectory of the registered
+    family ``task`` (``ltsgns_pyro.families``) with that family's dimension; ``ValueError`` naming the field."""
+    fam = family(task)
+    if tr.task != task:
+        raise ValueError(f"Trajectory.task: a {tr.task!r} trajectory where a {task!r} one is expected")
+    if tr.dim != fam.dim:
+        raise ValueError(f"Trajectory.mesh_pos: the {task!r} family is {fam.dim}D, got D={tr.dim}")
+
+
 @dataclass(frozen=True)
 class Normalization:
     """Isotropic map of world positions into [-1, 1]: ``x_n = (x - center) / scale`` (SPEC §2)."""
@@ -89,8 +99,6 @@ def write_trajectories(
 ) -> Path:
     """Write ``trajectories`` to ``path`` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
-    if task not in FAMILIES:
-        raise ValueError(f"write_trajectories: task must be one of {tuple(FAMILIES)}, got {task!r}")
     fam = family(task)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -111,11 +119,11 @@ def write_trajectories(
                 rejected_seeds=np.asarray(list(rejected_seeds), dtype=np.int64),
             )
             for i, tr in enumerate(trajectories):
-                if tr.task != task:
-                    raise ValueError(
-                        f"write_trajectories: trajectory {i} is a {tr.task!r} trajectory, file is {task!r}"
-                    )
-                tr.validate()
+                try:
+                    check_family(tr, task)
+                    tr.validate()
+                except ValueError as e:
+                    raise ValueError(f"write_trajectories: trajectory {i}: {e}") from e
                 g = f.create_group(f"traj_{i:05d}")
                 g.create_dataset("mesh_pos", data=tr.mesh_pos.astype(np.float64))
                 g.create_dataset("faces", data=tr.faces.astype(np.int64))
@@ -216,6 +224,7 @@ class TrajectoryFile:
             except OSError as e:
                 raise DatasetError(f"{self.path}: group {name} cannot be read (truncated file?): {e}") from e
         try:
+            check_family(tr, self.task)
             tr.validate()
         except ValueError as e:
             raise DatasetError(f"{self.path}: group {name}: {e}") from e

@@ -12,12 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ltsgns_pyro.families import FAMILIES
-
-# Points per cloud when a caller gives none: the registry's value for the dimension (600 plate, 850 tissue).
-# ``TaskSet`` always passes its family's ``points_per_cloud`` explicitly.
-DEFAULT_POINTS = {f.dim: f.points_per_cloud for f in FAMILIES.values()}
-
 
 def boundary_edges(faces: np.ndarray) -> np.ndarray:
     """Edges ``[B, 2]`` that belong to exactly one triangle."""
@@ -47,7 +41,7 @@ def sample_point_cloud(
     positions: np.ndarray,
     faces: np.ndarray,
     *,
-    num_points: int | None = None,
+    num_points: int,
     noise_std: float = 0.0,
     seed: int = 0,
     collider_center: np.ndarray | None = None,
@@ -59,7 +53,8 @@ def sample_point_cloud(
     Args:
         positions: ``[N, D]`` node positions of the frame (D = 2 or 3).
         faces: ``[F, 3]`` triangles over those nodes.
-        num_points: number of points (default 600 in 2D, 850 in 3D).
+        num_points: number of points; a task family's is ``TaskFamily.points_per_cloud`` (600 plate, 850
+            tissue), which ``TaskSet`` passes.
         noise_std: standard deviation of additive Gaussian noise.
         seed: seed of the draw.
         collider_center, collider_radius: in 2D, outline points inside this disk are occluded.
@@ -73,7 +68,7 @@ def sample_point_cloud(
     if not np.isfinite(positions).all():
         raise ValueError("positions: contains NaN or Inf")
     dim = positions.shape[1]
-    n = DEFAULT_POINTS[dim] if num_points is None else int(num_points)
+    n = int(num_points)
     if n < 0:
         raise ValueError(f"num_points: must be non-negative, got {n}")
     rng = np.random.default_rng(seed)

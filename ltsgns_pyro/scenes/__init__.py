@@ -3,7 +3,8 @@
 Public API: :class:`Scene` + :class:`EffectSpec` (a scene as data), :func:`simulate` /
 :class:`Simulator` (linearly implicit backward Euler over the declared effects only), the effect
 registry :data:`EFFECTS`, and the two seeded task generators :func:`generate_plate` and
-:func:`generate_tissue` (see :data:`GENERATORS`, :data:`DEFAULT_SPLITS`).
+:func:`generate_tissue`. Which generator belongs to which task family (and the default split sizes) is
+recorded one layer up, in ``ltsgns_pyro.families``.
 """
 
 from .contact import DiskContact, SphereContact
@@ -22,13 +23,10 @@ from .plate import build_plate_scene, generate_plate
 from .registry import EFFECTS, effect_class
 from .scene import EffectSpec, Scene, SimulationError
 from .tissue import build_tissue_scene, generate_tissue, tissue_youngs_modulus
-from .trajectory import TASKS, Trajectory
-
-GENERATORS = {"plate": generate_plate, "tissue": generate_tissue}
-DEFAULT_SPLITS = {"plate": (675, 135, 135), "tissue": (600, 120, 120)}
+from .trajectory import Trajectory
 
 __all__ = [
-    "DEFAULT_SPLITS", "EFFECTS", "GENERATORS", "TASKS",
+    "EFFECTS",
     "CorotationalP1", "DiskContact", "Effect", "EffectSpec", "Elasticity", "FixedNodes", "Gravity",
     "KinematicNodes", "LumpedMass", "RayleighDamping", "Scene", "SimulationError", "SimulationResult",
     "Simulator", "SphereContact", "Trajectory",

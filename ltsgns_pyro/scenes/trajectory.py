@@ -11,15 +11,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-TASKS = ("plate", "tissue")
-
 
 @dataclass(frozen=True)
 class Trajectory:
     """One recorded trajectory.
 
     Attributes:
-        task: ``"plate"`` (2D, disk collider) or ``"tissue"`` (3D, gripper).
+        task: the task family's name (``"plate"``, ``"tissue"``, ...). The simulator layer does not know the
+            families; the data layer checks the name against ``ltsgns_pyro.families`` (``data/hdf5.py``).
         mesh_pos: ``[T+1, N, D]`` float64 positions of the recorded mesh nodes, frame 0 is the initial state.
         faces: ``[F, 3]`` int64 triangles over the recorded nodes (plate: the plane triangles; tissue: the
             triangulated recorded surface), used for drawing, export and point clouds.
@@ -55,9 +54,12 @@ class Trajectory:
         return int(self.mesh_pos.shape[2])
 
     def validate(self) -> None:
-        """Raise ``ValueError`` naming the field if shapes or values are inconsistent."""
-        if self.task not in TASKS:
-            raise ValueError(f"Trajectory.task: unknown task {self.task!r}, expected one of {TASKS}")
+        """Raise ``ValueError`` naming the field if shapes or values are inconsistent.
+
+        The family (a registered name, its dimension) is checked by the data layer, ``data.hdf5.check_family``.
+        """
+        if not isinstance(self.task, str) or not self.task:
+            raise ValueError(f"Trajectory.task: expected a task family name, got {self.task!r}")
         if self.mesh_pos.ndim != 3 or self.mesh_pos.shape[2] not in (2, 3):
             raise ValueError(f"Trajectory.mesh_pos: expected [T+1, N, D] with D in (2, 3), got {self.mesh_pos.shape}")
         t1, n, d = self.mesh_pos.shape
