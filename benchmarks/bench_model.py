@@ -39,7 +39,7 @@ def prodmp_error(num_systems: int, num_steps: int) -> float:
     errors = []
     for basis in ("phase", "time"):
         torch.manual_seed(0)
-        p = ProDMP(basis=basis)
+        p = ProDMP(basis=basis, tau_min=ModelConfig().tau_min)
         w = 3 * torch.randn(num_systems, p.num_basis, dtype=f64)
         g, y0, dy0 = (torch.randn(num_systems, dtype=f64) for _ in range(3))
         tau = torch.linspace(0.3, 3.3, num_systems, dtype=f64)

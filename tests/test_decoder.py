@@ -82,7 +82,7 @@ def test_flat_node_batch_matches_padded_layout() -> None:
 
 def test_trajectory_head_layout_and_initial_state() -> None:
     h, z = inputs()
-    dec, head = make_decoder(), TrajectoryHead(ProDMP())
+    dec, head = make_decoder(), TrajectoryHead(ProDMP(tau_min=ModelConfig().tau_min))
     params = dec(h, z)
     g = torch.Generator().manual_seed(2)
     y0 = torch.randn(B, N, D, generator=g, dtype=F64)
@@ -108,7 +108,7 @@ def test_trajectory_head_layout_and_initial_state() -> None:
 
 def test_gradients_reach_z_and_parameters() -> None:
     h, z = inputs()
-    dec, head = make_decoder(), TrajectoryHead(ProDMP())
+    dec, head = make_decoder(), TrajectoryHead(ProDMP(tau_min=ModelConfig().tau_min))
     z = z.clone().requires_grad_(True)
     y0 = torch.zeros(B, N, D, dtype=F64)
     y = head(dec(h, z), y0, torch.linspace(0, 1, 11, dtype=F64))

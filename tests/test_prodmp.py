@@ -15,11 +15,12 @@ from ltsgns_pyro.model import LTSGNS, ModelConfig
 from ltsgns_pyro.nn import ProDMP, rk4_prodmp, tau_from_logit
 
 F64 = torch.float64
+TAU_MIN, TAU_RANGE = ModelConfig().tau_min, ModelConfig().tau_range  # their one home
 
 
 @pytest.fixture(scope="module")
 def prodmp() -> ProDMP:
-    return ProDMP()
+    return ProDMP(tau_min=TAU_MIN)
 
 
 def _random_systems(n: int, seed: int, weight_std: float = 1.0) -> tuple[torch.Tensor, ...]:
@@ -43,7 +44,7 @@ def _random_systems(n: int, seed: int, weight_std: float = 1.0) -> tuple[torch.T
     ],
 )
 def test_matches_rk4(kwargs: dict, weight_std: float) -> None:
-    p = ProDMP(**kwargs)
+    p = ProDMP(tau_min=TAU_MIN, **kwargs)
     w, goal, tau, y0, dy0 = _random_systems(24, seed=1, weight_std=weight_std)
     times, ref = rk4_prodmp(p, w, goal, tau, y0, dy0, num_steps=2000)
     y = p.positions(w, goal, tau, y0, times, dy0)
@@ -85,7 +86,7 @@ def test_grid_points_and_midpoints(prodmp: ProDMP) -> None:
 @pytest.mark.parametrize("basis", ["phase", "time"])
 def test_arbitrary_times_match_quadrature(basis: str) -> None:
     """Interpolated basis at off-grid s equals an adaptive quadrature of the convolution integral."""
-    prodmp = ProDMP(basis=basis)
+    prodmp = ProDMP(tau_min=TAU_MIN, basis=basis)
     g = torch.Generator().manual_seed(3)
     s_values = torch.rand(6, generator=g, dtype=F64) * 2.0 + 1e-3
     basis_values = prodmp.weight_basis(s_values)
@@ -117,7 +118,7 @@ def _reference_phase_forcing(s: np.ndarray, num_basis: int, alpha_x: float, fact
 
 @pytest.mark.parametrize("factor", [1.0, 2.0])
 def test_phase_basis_definition(factor: float) -> None:
-    p = ProDMP(bandwidth_factor=factor, auto_scale=False)
+    p = ProDMP(tau_min=TAU_MIN, bandwidth_factor=factor, auto_scale=False)
     # centres: times evenly spaced on [0, 1], mapped to the phase
     torch.testing.assert_close(p.centers, torch.linspace(0, 1, 10, dtype=F64), rtol=0, atol=1e-15)
     x_c = torch.exp(-2.0 * torch.arange(10, dtype=F64) / 9)
@@ -141,7 +142,7 @@ def test_phase_basis_definition(factor: float) -> None:
 
 
 def test_time_basis_definition() -> None:
-    p = ProDMP(basis="time", auto_scale=False, bandwidth_factor=1.5)
+    p = ProDMP(tau_min=TAU_MIN, basis="time", auto_scale=False, bandwidth_factor=1.5)
     s = torch.linspace(0.0, 3.4, 101, dtype=F64)
     phi = torch.exp(-0.5 * ((s[:, None] - torch.linspace(0, 1, 10, dtype=F64)) / (1.5 / 9)) ** 2)
     ref = 25.0**2 / 4 * torch.exp(-2.0 * s)[:, None] * phi / phi.sum(-1, keepdim=True)
@@ -151,7 +152,7 @@ def test_time_basis_definition() -> None:
 @pytest.mark.parametrize("basis", ["phase", "time"])
 def test_ode_residual_of_closed_form(basis: str) -> None:
     """The closed form solves y'' = alpha (beta (g - y) - y') + f(s) with f from the definition (tau = 1)."""
-    p = ProDMP(basis=basis, auto_scale=False)
+    p = ProDMP(tau_min=TAU_MIN, basis=basis, auto_scale=False)
     g = torch.Generator().manual_seed(11)
     w = (1000.0 if basis == "phase" else 1.0) * torch.randn(3, 10, generator=g, dtype=F64)
     goal, y0, dy0 = (torch.randn(3, generator=g, dtype=F64) for _ in range(3))
@@ -173,7 +174,7 @@ def test_ode_residual_of_closed_form(basis: str) -> None:
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_no_overflow_any_tau(prodmp: ProDMP, dtype: torch.dtype) -> None:
     o = torch.tensor([-80.0, -20.0, -3.0, 0.0, 3.0, 20.0, 80.0], dtype=dtype)
-    tau = tau_from_logit(o).requires_grad_(True)  # spans [0.3, 3.3] including both ends
+    tau = tau_from_logit(o, TAU_MIN, TAU_RANGE).requires_grad_(True)  # spans [0.3, 3.3] including both ends
     assert tau.min() >= 0.3 and tau.max() <= 3.3
     w = (1e3 * torch.randn(7, 10)).to(dtype).requires_grad_(True)
     goal = torch.randn(7, dtype=dtype, requires_grad=True)
@@ -212,7 +213,7 @@ def test_broadcasting_over_samples_tasks_nodes_dofs(prodmp: ProDMP) -> None:
 
 @pytest.mark.parametrize("basis", ["phase", "time"])
 def test_auto_scale_is_weight_rescaling(basis: str) -> None:
-    plain, scaled = ProDMP(basis=basis, auto_scale=False), ProDMP(basis=basis)
+    plain, scaled = ProDMP(tau_min=TAU_MIN, basis=basis, auto_scale=False), ProDMP(tau_min=TAU_MIN, basis=basis)
     assert scaled.auto_scale  # on by default, as in the reference configuration
     # every column peaks at exactly +1 (within the default grid, which holds all the peaks)
     torch.testing.assert_close(scaled.phi_grid.amax(0), torch.ones(10, dtype=F64), rtol=0, atol=1e-12)
@@ -227,7 +228,7 @@ def test_auto_scale_is_weight_rescaling(basis: str) -> None:
 
 @pytest.mark.parametrize("basis", ["phase", "time"])
 def test_auto_scale_uses_signed_maximum_on_0_to_6(basis: str) -> None:
-    ref = ProDMP(basis=basis)
+    ref = ProDMP(tau_min=TAU_MIN, basis=basis)
     # a grid that covers exactly s in [0, 6] (tau_min = 1/6): its columns' signed maxima are the divisors
     wide = ProDMP(basis=basis, auto_scale=False, tau_min=1.0 / 6, num_grid=60001)
     assert wide.s_max == pytest.approx(6.0)
@@ -237,14 +238,14 @@ def test_auto_scale_uses_signed_maximum_on_0_to_6(basis: str) -> None:
     # a grid beyond s = 6 (tau_min = 0.1, s_max = 10, 3x coarser: the peaks are located to ~1e-6) agrees
     torch.testing.assert_close(ProDMP(basis=basis, tau_min=0.1).weight_scale, ref.weight_scale, rtol=1e-5, atol=0)
     # a negative forcing constant flips every column: the signed maximum flips with it
-    neg = ProDMP(basis=basis, forcing_scale=-ref.forcing_scale)
+    neg = ProDMP(tau_min=TAU_MIN, basis=basis, forcing_scale=-ref.forcing_scale)
     torch.testing.assert_close(neg.weight_scale, -ref.weight_scale, rtol=1e-12, atol=0)
     torch.testing.assert_close(neg.phi_grid, ref.phi_grid, rtol=0, atol=1e-12)
     assert neg.phi_grid.amax(0).min() > 1 - 1e-12
 
 
 def test_relative_goal_equals_absolute_goal() -> None:
-    rel, absolute = ProDMP(relative_goal=True), ProDMP(relative_goal=False)
+    rel, absolute = ProDMP(tau_min=TAU_MIN, relative_goal=True), ProDMP(tau_min=TAU_MIN, relative_goal=False)
     w, goal, tau, y0, dy0 = _random_systems(8, seed=7)
     times = torch.linspace(0, 1, 21, dtype=F64)
     torch.testing.assert_close(
@@ -254,12 +255,12 @@ def test_relative_goal_equals_absolute_goal() -> None:
     y = rel.positions(torch.zeros_like(w), goal, torch.full_like(tau, 0.3), y0, torch.tensor([1.0], dtype=F64))
     torch.testing.assert_close(y[:, 0], y0 + goal, rtol=0, atol=1e-6 * (1 + goal.abs().max().item()))
     assert rel.forcing_scale == 1.0
-    assert math.isclose(ProDMP(basis="time").forcing_scale, 25.0**2 / 4)
+    assert math.isclose(ProDMP(tau_min=TAU_MIN, basis="time").forcing_scale, 25.0**2 / 4)
 
 
 @pytest.mark.parametrize("basis", ["phase", "time"])
 def test_gradcheck_weights_goal_tau(basis: str) -> None:
-    prodmp = ProDMP(basis=basis)
+    prodmp = ProDMP(tau_min=TAU_MIN, basis=basis)
     g = torch.Generator().manual_seed(8)
     n, q = 3, 5
     w = torch.randn(n, 10, generator=g, dtype=F64, requires_grad=True)
@@ -277,11 +278,11 @@ def test_gradcheck_weights_goal_tau(basis: str) -> None:
 
 
 def test_defaults_are_the_reference_prodmp() -> None:
-    p = ProDMP()
+    p = ProDMP(tau_min=TAU_MIN)
     assert (p.basis_type, p.auto_scale, p.bandwidth_factor, p.forcing_scale) == ("phase", True, 1.0, 1.0)
-    assert (p.num_basis, p.alpha, p.alpha_phase, p.relative_goal, p.tau_min) == (10, 25.0, 2.0, True, 0.3)
+    assert (p.num_basis, p.alpha, p.alpha_phase, p.relative_goal) == (10, 25.0, 2.0, True)
     cfg = ModelConfig()
-    assert (cfg.basis, cfg.auto_scale) == ("phase", True)
+    assert (cfg.basis, cfg.auto_scale, cfg.tau_min, cfg.tau_range) == ("phase", True, 0.3, 3.0)
     spec = AnchorGraphBuilder.for_task("plate", 2).spec
     small = ModelConfig(latent=8, num_blocks=1, repeats=1, decoder_hidden=8)
     assert LTSGNS(spec, small).head.prodmp.basis_type == "phase"
@@ -289,5 +290,9 @@ def test_defaults_are_the_reference_prodmp() -> None:
     assert (timed.basis_type, timed.auto_scale, timed.forcing_scale) == ("time", False, 25.0**2 / 4)
     with pytest.raises(ValueError, match="ModelConfig.basis"):
         ModelConfig(basis="space")
+    with pytest.raises(TypeError, match="tau_min"):
+        ProDMP()  # tau_min has one home, ModelConfig: no second default here
+    with pytest.raises(TypeError, match="tau_min"):
+        tau_from_logit(torch.zeros(1))
     with pytest.raises(ValueError, match="basis"):
-        ProDMP(basis="space")
+        ProDMP(tau_min=TAU_MIN, basis="space")

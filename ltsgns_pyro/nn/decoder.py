@@ -37,7 +37,8 @@ class NodeDecoder(nn.Module):
     -> Linear(hidden, D (W + 1) + 1)`` with ``num_hidden_layers`` hidden layers (default 2) of width
     ``hidden`` (``ModelConfig.decoder_hidden``). ``tau = tau_min + tau_range * sigmoid(o)`` with ``tau_min`` /
     ``tau_range`` required (their one home is ``ModelConfig``: 0.3 + 3 sigmoid(o)).
-    ``z_dim = 0`` gives a z-free decoder (MGN(MP)); then pass ``z=None``.
+    ``z_dim = 0`` gives a z-free decoder (no latent input at all); then pass ``z=None``. (The MGN(MP) baseline
+    is not this: it keeps the LTS-GNS network with its ``z_dim`` and feeds ``z ≡ 0``, ``baselines/mgn_mp.py``.)
 
     ``forward(h, z, batch=None)``:
         * ``batch=None``: ``h [..., N, H]``, ``z [..., d]``; the leading dims broadcast
@@ -105,9 +106,9 @@ class TrajectoryHead(nn.Module):
         * with ``batch [N]`` (flat node batch): ``[B, Q]``, gathered per node.
     """
 
-    def __init__(self, prodmp: ProDMP | None = None) -> None:
+    def __init__(self, prodmp: ProDMP) -> None:
         super().__init__()
-        self.prodmp = ProDMP() if prodmp is None else prodmp
+        self.prodmp = prodmp
 
     def forward(
         self, params: ProDMPParameters, y0: torch.Tensor, times: torch.Tensor,

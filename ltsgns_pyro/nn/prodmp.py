@@ -65,7 +65,8 @@ class ProDMP(nn.Module):
         auto_scale: divide each weight-basis column by its signed maximum over ``s in [0, 6]`` (on by default,
             as in the LTS-GNS reference configuration); equivalent to forcing weights ``w_i * weight_scale[i]``
             in the ODE (the ``weight_scale`` buffer holds the divisors' reciprocals).
-        tau_min: smallest tau the grid must cover (0.3, the lower end of ``0.3 + 3 sigmoid(o)``).
+        tau_min: smallest tau the grid must cover, keyword-only and required: the lower end of the decoder's
+            ``tau_min + tau_range sigmoid(o)``, whose one home is ``ModelConfig.tau_min`` (0.3).
         forcing_scale: constant ``c`` in ``f = c x sum w phi_hat``; ``None`` means 1 for the phase basis and
             ``alpha * beta`` for the time basis.
         bandwidth_factor: phase basis: ``b_i = bandwidth_factor / (x_c[i+1] - x_c[i])^2``; time basis: RBF
@@ -75,7 +76,7 @@ class ProDMP(nn.Module):
 
     def __init__(
         self, num_basis: int = 10, alpha: float = 25.0, alpha_phase: float = 2.0, duration: float = 1.0,
-        num_grid: int = 32769, relative_goal: bool = True, auto_scale: bool = True, tau_min: float = 0.3,
+        num_grid: int = 32769, relative_goal: bool = True, auto_scale: bool = True, *, tau_min: float,
         forcing_scale: float | None = None, bandwidth_factor: float = 1.0, basis: str = "phase",
     ) -> None:
         super().__init__()
@@ -239,8 +240,9 @@ class ProDMP(nn.Module):
         )
 
 
-def tau_from_logit(o: torch.Tensor, tau_min: float = 0.3, tau_range: float = 3.0) -> torch.Tensor:
-    """Per-node time constant ``tau = tau_min + tau_range * sigmoid(o)`` in ``(0.3, 3.3)`` (SPEC §4)."""
+def tau_from_logit(o: torch.Tensor, tau_min: float, tau_range: float) -> torch.Tensor:
+    """Per-node time constant ``tau = tau_min + tau_range * sigmoid(o)`` in ``(tau_min, tau_min + tau_range)``
+    (SPEC §4; both from ``ModelConfig``: 0.3 and 3, i.e. ``(0.3, 3.3)``)."""
     return tau_min + tau_range * torch.sigmoid(o)
 
 
