@@ -61,22 +61,32 @@ def guide_log_q(kind, guide, z, batch):
     return guide.get_posterior().log_prob(z.reshape(-1))
 
 
-def expected_elbo(kind, guide, model, batch, z, renyi=False):
+def expected_elbo(kind, guide, model, batch, z):
     scale = batch.num_tasks_total / batch.num_tasks
     log_p = model.target(batch)(z.unsqueeze(0))[0]  # [B], the fast path: per task, unscaled
     log_q = guide_log_q(kind, guide, z, batch)
     if kind == "AutoMultivariateNormal":  # one joint latent outside the plate (only valid on the full batch)
-        # Pyro's RenyiELBO bounds every element of an independent plate separately and so subtracts a global
-        # log q once per task (a documented limitation: use Trace_ELBO with AutoMultivariateNormal)
-        return scale * log_p.sum() - (batch.num_tasks if renyi else 1) * log_q
+        return scale * log_p.sum() - log_q
     return scale * (log_p - log_q).sum()
+
+
+#: a known Pyro limitation, not a behaviour we rely on (README, "guides x ELBOs" table): RenyiELBO bounds every
+#: element of an independent plate separately, so with one joint latent outside the plate
+#: (AutoMultivariateNormal) it subtracts the joint log q once per task instead of once. Use Trace_ELBO there.
+#: strict: should Pyro change this, the test passes unexpectedly and fails, so this note is revisited.
+RENYI_JOINT_LATENT = pytest.mark.xfail(
+    strict=True, raises=AssertionError,
+    reason="Pyro's RenyiELBO subtracts a joint (outside-the-plate) log q once per plate element",
+)
 
 
 @pytest.mark.parametrize("mode", ["full", "subsampled"])
 @pytest.mark.parametrize("elbo", list(ELBOS))
 @pytest.mark.parametrize("kind", ["GMMGuide", "AutoNormal", "AutoMultivariateNormal"])
-def test_elbo_is_scaled_by_the_plate(setup, kind, elbo, mode):
+def test_elbo_is_scaled_by_the_plate(setup, kind, elbo, mode, request):
     _, model, batches = setup
+    if (kind, elbo, mode) == ("AutoMultivariateNormal", "RenyiELBO", "full"):
+        request.applymarker(RENYI_JOINT_LATENT)
     guide = make_guide(kind, model)
     batch = batches["full" if mode == "full" else "small"]
     if kind == "AutoMultivariateNormal" and mode == "subsampled":
@@ -90,7 +100,7 @@ def test_elbo_is_scaled_by_the_plate(setup, kind, elbo, mode):
     pyro.set_rng_seed(1)
     z = poutine.trace(guide).get_trace(batch).nodes["z"]["value"]
     with torch.no_grad():
-        expected = expected_elbo(kind, guide, model, batch, z, renyi=elbo == "RenyiELBO")
+        expected = expected_elbo(kind, guide, model, batch, z)
     assert np.isfinite(loss)
     np.testing.assert_allclose(-loss, float(expected), rtol=1e-9, atol=1e-6)
 
