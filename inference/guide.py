@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import pyro
@@ -136,6 +136,7 @@ class GMMGuide(PyroModule):
             for name in SampleHistory.FIELDS:
                 self.register_buffer("history_" + name, getattr(empty, name))
         self._info: SiteInfo | None = None
+        self._info_key: tuple | None = None
         self.reset_from_prior()
 
     # ------------------------------------------------------------------ table access
@@ -252,16 +253,25 @@ class GMMGuide(PyroModule):
 
     # ------------------------------------------------------------------ the Pyro guide
     def site_info(self, *args: Any, **kwargs: Any) -> SiteInfo:
-        """Prototype-trace the model once (cached) and validate the site against the config."""
-        if self._info is None:
+        """The site's :class:`SiteInfo` for these arguments, validated against the config.
+
+        The full prototype trace (site dimension, plate nesting) is cached per plate and dtype; the dtype and
+        the batch's sizes come from the cheap run of the model up to the site (:meth:`task_plate`) on every
+        call, so ``model.double()`` or a batch of another size is seen.
+        """
+        return self._site_info(read_task_plate(self.model, args, kwargs, self.site), args, kwargs)
+
+    def _site_info(self, plate: TaskPlate, args: tuple, kwargs: dict) -> SiteInfo:
+        key = (plate.name, plate.dim, plate.dtype)
+        if self._info is None or self._info_key != key:
             info = inspect_site(self.model, args, kwargs, self.site)
             if info.dim != self.config.dim:
                 raise ValueError(
                     f"site {self.site!r} has dimension {info.dim} but the guide was built for dim="
                     f"{self.config.dim} (set SemtruxConfig(dim={info.dim}))"
                 )
-            self._info = info
-        return self._info
+            self._info, self._info_key = info, key
+        return replace(self._info, num_tasks=plate.subsample_size, full_size=plate.full_size)
 
     def distribution(self, task_ids: Tensor | None = None, dtype: torch.dtype = torch.float64) -> dist.Distribution:
         """The mixture as a Pyro distribution with ``batch_shape [B]``, ``event_shape [d]``."""
@@ -284,8 +294,8 @@ class GMMGuide(PyroModule):
 
     def forward(self, *args: Any, **kwargs: Any) -> Tensor:
         """Sample the site inside the model's task plate, for the rows the plate subsamples."""
-        info = self.site_info(*args, **kwargs)
         plate = self.task_plate(*args, **kwargs)
+        info = self._site_info(plate, args, kwargs)
         if plate.drawn:  # the model draws its subsample: draw it here, Pyro replays it into the model
             with pyro.plate(plate.name, plate.full_size, subsample_size=plate.subsample_size, dim=plate.dim) as ids:
                 return pyro.sample(self.site, self.distribution(ids, info.dtype))
@@ -317,9 +327,9 @@ class GMMGuide(PyroModule):
         """
         self._sync_table()
         if target is None:
-            info = self.site_info(*args, **kwargs)
+            plate = self.task_plate(*args, **kwargs) if task_ids is None else None
+            info = self.site_info(*args, **kwargs) if plate is None else self._site_info(plate, args, kwargs)
             if task_ids is None:
-                plate = self.task_plate(*args, **kwargs)
                 if plate.drawn:
                     raise ValueError(
                         f"update: the model's plate {plate.name!r} draws a new subsample on every call; give it the "

@@ -128,6 +128,7 @@ class TaskPlate:
         indices: ``LongTensor [B]``, the subsample (``arange(full_size)`` without subsampling).
         drawn: True if the plate draws its subsample itself (``subsample_size=`` without ``subsample=``): a
             guide must then open the plate with ``subsample_size`` so Pyro replays its draw into the model.
+        dtype: the dtype of the site's distribution for these arguments (it follows e.g. ``model.double()``).
     """
 
     name: str
@@ -135,6 +136,7 @@ class TaskPlate:
     full_size: int
     indices: Tensor
     drawn: bool
+    dtype: torch.dtype | None = None
 
     @property
     def subsample_size(self) -> int:
@@ -152,6 +154,7 @@ class _PlateReader(Messenger):
         super().__init__()
         self.site = site
         self.drawn: set[str] = set()
+        self.seen: list[str] = []  # sample sites before ``site`` (all of them if the model has no such site)
         self.plate: TaskPlate | None = None
 
     def _process_message(self, msg: Any) -> None:
@@ -161,6 +164,8 @@ class _PlateReader(Messenger):
                 self.drawn.add(msg["name"])
             return
         if msg["type"] != "sample" or msg["name"] != self.site:
+            if msg["type"] == "sample":
+                self.seen.append(msg["name"])
             return
         frames = [f for f in msg["cond_indep_stack"] if f.vectorized and f.dim == -1]
         if not frames:
@@ -169,8 +174,18 @@ class _PlateReader(Messenger):
         plates = [m for m in _PYRO_STACK if isinstance(m, SubsampleMessenger) and m.name == frame.name]
         indices = plates[-1].indices if plates else torch.arange(frame.size)
         full = frame.full_size if frame.full_size is not None else frame.size
-        self.plate = TaskPlate(frame.name, frame.dim, int(full), indices.long(), frame.name in self.drawn)
+        drawn = frame.name in self.drawn
+        self.plate = TaskPlate(frame.name, frame.dim, int(full), indices.long(), drawn, _dtype_of(msg["fn"]))
         raise _StopAtSite
+
+
+def _dtype_of(fn: Any) -> torch.dtype:
+    """The dtype of a draw of ``fn`` without drawing: its mean's, else one draw with the RNG state restored."""
+    try:
+        return fn.mean.dtype
+    except (NotImplementedError, AttributeError):
+        with torch.random.fork_rng(devices=[]):
+            return fn.sample().dtype
 
 
 def read_task_plate(model: Callable[..., Any], args: tuple, kwargs: dict, site: str) -> TaskPlate:
@@ -187,7 +202,7 @@ def read_task_plate(model: Callable[..., Any], args: tuple, kwargs: dict, site: 
     except _StopAtSite:
         pass
     if reader.plate is None:
-        raise KeyError(f"the model has no sample site named {site!r}")
+        raise KeyError(f"the model has no sample site named {site!r}; its sample sites are {reader.seen}")
     return reader.plate
 
 

@@ -196,3 +196,19 @@ def test_posterior_predictive_trajectory_and_context(setup):
         tr = poutine.trace(model).get_trace(batch, steps=steps)
     assert tr.nodes["trajectory"]["value"].shape == (B, 3, 16, 2)
     np.testing.assert_allclose(tr.nodes["trajectory"]["value"][:, 0], batch.anchor_pos, atol=1e-10)  # ŷ(0) = y0
+
+
+def test_gmm_guide_follows_model_double():
+    """After ``model.double()`` the guide samples (and scores) in float64: it does not keep the first dtype."""
+    trajs = [fake_plate(s, steps=8) for s in range(2)]
+    ts32, ts64 = TaskSet(trajs, num_anchors=2), TaskSet(trajs, num_anchors=2, dtype=torch.float64)
+    torch.manual_seed(0)
+    model = LTSGNS(ts32.graphs.spec, TINY)
+    guide = GMMGuide(model, ts32.num_test_tasks, config=SemtruxConfig(num_components=2, dim=2), seed=0)
+    assert guide(next(ts32.test_batches(2))).dtype == torch.float32
+    model.double()
+    batch = next(ts64.test_batches(2))
+    tr = poutine.trace(guide).get_trace(batch)
+    assert tr.nodes["z"]["value"].dtype == torch.float64
+    elbo = -Trace_ELBO().loss(model, guide, batch)
+    assert np.isfinite(elbo)

@@ -179,3 +179,29 @@ def test_guide_follows_a_subsampling_plate_given_or_drawn():
     assert torch.equal(gtr.nodes["tasks"]["value"], mtr.nodes["tasks"]["value"]) and mtr.nodes["z"]["scale"] == 2.5
     with pytest.raises(ValueError, match="draws a new subsample on every call"):
         guide.update(x, y, None, 4)
+
+
+def test_site_info_follows_the_models_dtype_and_batch_size(monkeypatch):
+    """The guide samples in the model's current dtype (e.g. after ``model.double()``) and sizes, not the first's."""
+    import inference.guide as guide_module
+
+    prototypes = []
+    inspect = guide_module.inspect_site
+    monkeypatch.setattr(guide_module, "inspect_site", lambda *a: prototypes.append(a[1][0].dtype) or inspect(*a))
+
+    def model(x):
+        with pyro.plate("tasks", 6, subsample=torch.arange(x.shape[0])):
+            z = pyro.sample("z", dist.Normal(torch.zeros(2, dtype=x.dtype), 1.0).to_event(1))
+            pyro.sample("y", dist.Normal(z, 1.0).to_event(1), obs=x)
+
+    guide = GMMGuide(model, 6, config=SemtruxConfig(dim=2, num_components=2), seed=0)
+    x32 = torch.zeros(4, 2)
+    assert guide(x32).dtype == torch.float32 and guide.site_info(x32).num_tasks == 4
+    assert guide(x32[:3]).shape == (3, 2) and guide.site_info(x32[:3]).num_tasks == 3
+    info = guide.site_info(x32.double()[:2])
+    assert (info.dtype, info.num_tasks, info.full_size) == (torch.float64, 2, 6)
+    tr = poutine.trace(guide).get_trace(x32.double())
+    assert tr.nodes["z"]["value"].dtype == torch.float64 and tr.log_prob_sum().dtype == torch.float64
+    assert guide(x32).dtype == torch.float32  # and back
+    # the full prototype trace runs only when the dtype changes, not per call or batch size
+    assert prototypes == [torch.float32, torch.float64, torch.float32]
