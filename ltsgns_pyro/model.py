@@ -34,14 +34,12 @@ import pyro.distributions as dist
 import torch
 from pyro.nn import PyroModule
 
-from inference.rng import derive_seed
 from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import GraphSpec, mesh_node_index
 from ltsgns_pyro.likelihood import chamfer_log_factor, gaussian_log_likelihood
 from ltsgns_pyro.nn import MessagePassingNetwork, NodeDecoder, ProDMP, TrajectoryHead
+from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskBatch
-
-SEED_STREAM_PRIOR = 21  # derive_seed(prior_seed, SEED_STREAM_PRIOR): the fixed random GMM prior's means
 
 
 @dataclass(frozen=True)
@@ -137,7 +135,7 @@ class LTSGNS(PyroModule):
             ProDMP(num_basis=cfg.num_basis, auto_scale=cfg.auto_scale, basis=cfg.basis, tau_min=cfg.tau_min)
         )
         if cfg.prior == "gmm":
-            g = torch.Generator().manual_seed(derive_seed(cfg.prior_seed, SEED_STREAM_PRIOR))
+            g = torch.Generator().manual_seed(stream_seed(cfg.prior_seed, Stream.PRIOR))
             self.register_buffer("prior_means", torch.randn(cfg.prior_components, cfg.z_dim, generator=g))
 
     # ---- prior ------------------------------------------------------------------------------------------

@@ -24,8 +24,8 @@ A guide table for all training tasks has ``num_train_tasks`` rows; test tasks ge
 If a drawn ``C`` exceeds the future of some task in the batch (late anchors in short trajectories), the
 batch uses the smallest future length of its tasks instead; the batch size still follows the drawn ``C``.
 
-Seeds: every draw derives its seed with :func:`inference.rng.derive_seed` from the user's ``seed``, a
-stream constant below and the draw's keys (epoch, trajectory, anchor, frame, C).
+Seeds: every draw derives its seed with :func:`ltsgns_pyro.seeding.stream_seed` from the user's ``seed``, a
+named :class:`~ltsgns_pyro.seeding.Stream` and the draw's keys (epoch, trajectory, anchor, frame, C).
 """
 
 from __future__ import annotations
@@ -37,21 +37,16 @@ from typing import Literal
 import numpy as np
 import torch
 
-from inference.rng import derive_seed
 from ltsgns_pyro.data.hdf5 import TrajectoryFile
 from ltsgns_pyro.data.pointcloud import boundary_edges, sample_point_cloud
 from ltsgns_pyro.families import TaskFamily, family
 from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, batch_graphs
 from ltsgns_pyro.scenes.trajectory import Trajectory
+from ltsgns_pyro.seeding import Stream, stream_seed
 
 TEST_CONTEXT_SIZES = (1, 5, 10, 20, 30)
 ID_SPACES = ("train", "test")
 
-# derive_seed stream constants (one per kind of draw)
-STREAM_TRAIN_EPOCH = 11  # (seed, stream, epoch): task order and context sizes of an epoch
-STREAM_FIXED_CONTEXT = 12  # (seed, stream, traj, anchor): the fixed context permutation (resample=False)
-STREAM_TEST_CONTEXT = 13  # (seed, stream, traj, C): test context frames
-STREAM_CLOUD = 14  # (seed, stream, epoch or -1 for test, traj, frame): one point cloud
 
 
 def batch_size_for(context_size: int, batch_cost: float) -> int:
@@ -307,7 +302,7 @@ class TaskSet:
                     tr.faces,
                     num_points=self.num_points,
                     noise_std=self.point_noise,
-                    seed=derive_seed(seed, STREAM_CLOUD, epoch, traj, int(s)),
+                    seed=stream_seed(seed, Stream.CLOUD, epoch, traj, int(s)),
                     **kw,
                 )
             )
@@ -395,7 +390,7 @@ class TaskSet:
         lo, hi = context_range
         if not 1 <= lo <= hi:
             raise ValueError(f"context_range: expected 1 <= lo <= hi, got {context_range}")
-        rng = np.random.default_rng(derive_seed(seed, STREAM_TRAIN_EPOCH, epoch))
+        rng = np.random.default_rng(stream_seed(seed, Stream.TRAIN_EPOCH, epoch))
         order = rng.permutation(self.num_train_tasks)
         pos = 0
         while pos < len(order):
@@ -416,7 +411,7 @@ class TaskSet:
     def _context_for(self, traj: int, anchor: int, c: int, rng: np.random.Generator | None, seed: int) -> np.ndarray:
         future = np.arange(anchor + 1, self.num_steps + 1)
         if rng is None:  # fixed once per task: one permutation of the future, first C entries
-            rng_fixed = np.random.default_rng(derive_seed(seed, STREAM_FIXED_CONTEXT, traj, anchor))
+            rng_fixed = np.random.default_rng(stream_seed(seed, Stream.FIXED_CONTEXT, traj, anchor))
             return np.sort(rng_fixed.permutation(future)[:c])
         return np.sort(rng.choice(future, size=c, replace=False))
 
@@ -434,7 +429,7 @@ class TaskSet:
             ctx = np.stack(
                 [
                     np.sort(
-                        np.random.default_rng(derive_seed(seed, STREAM_TEST_CONTEXT, i, context_size)).choice(
+                        np.random.default_rng(stream_seed(seed, Stream.TEST_CONTEXT, i, context_size)).choice(
                             np.arange(1, self.num_steps + 1), size=context_size, replace=False
                         )
                     )

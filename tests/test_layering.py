@@ -11,16 +11,19 @@ ROOT = Path(__file__).resolve().parents[1]
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
     "scenes": set(),
+    "seeding": set(),
     "families": {"scenes"},
-    "data": {"families", "scenes"},
+    "data": {"families", "scenes", "seeding"},
     "viz": set(),
     "nn": set(),
     "likelihood": set(),
     "graph": {"families", "scenes"},
-    "tasks": {"graph", "data", "families", "scenes"},
-    "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
-    "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
-    "cli": {"baselines", "model", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"},
+    "tasks": {"graph", "data", "families", "scenes", "seeding"},
+    "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
+    "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
+    "cli": {
+        "baselines", "model", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood", "seeding"
+    },
 }
 
 

@@ -1,8 +1,8 @@
 """Data-set generation: seeded trajectories for the train/val/test splits of one task (SPEC §1–2).
 
 Every trajectory's seed is derived from ``(base_seed, split, index, attempt)`` with the project's one seeding
-scheme (:func:`inference.rng.derive_seed`) and stored with it, so any trajectory (and any whole file) can be
-regenerated bit for bit.
+scheme (:func:`ltsgns_pyro.seeding.stream_seed`, stream ``TRAJECTORY``) and stored with it, so any
+trajectory (and any whole file) can be regenerated bit for bit.
 """
 
 from __future__ import annotations
@@ -14,14 +14,13 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from inference.rng import derive_seed
 from ltsgns_pyro.data.hdf5 import Normalization, write_trajectories
 from ltsgns_pyro.families import FAMILIES, family
 from ltsgns_pyro.scenes import SimulationError
 from ltsgns_pyro.scenes.trajectory import Trajectory
+from ltsgns_pyro.seeding import Stream, stream_seed
 
 SPLITS = ("train", "val", "test")
-SEED_STREAM_TRAJECTORY = 1  # derive_seed(base, SEED_STREAM_TRAJECTORY, split, index, attempt)
 
 MAX_ATTEMPTS = 5
 
@@ -33,7 +32,7 @@ def trajectory_seed(base_seed: int, split: str, index: int, attempt: int = 0) ->
     """
     if split not in SPLITS:
         raise ValueError(f"trajectory_seed: split must be one of {SPLITS}, got {split!r}")
-    return derive_seed(base_seed, SEED_STREAM_TRAJECTORY, SPLITS.index(split), index, attempt) & 0xFFFFFFFF
+    return stream_seed(base_seed, Stream.TRAJECTORY, SPLITS.index(split), index, attempt) & 0xFFFFFFFF
 
 
 def _generate_one(job: tuple[str, int, str, int, str | float, int | None]) -> tuple[Trajectory, list[tuple[int, str]]]:
