@@ -128,3 +128,18 @@ def test_readme_has_examples_and_the_ci_command():
     assert len(BLOCKS) >= 3
     ci = (README.parent / ".ci" / "run").read_text().strip().splitlines()[-1]
     assert ci in README.read_text(), "the README's test command must be exactly what .ci/run runs"
+
+
+def test_the_layout_block_names_every_module():
+    """README "Layout": every module of ltsgns_pyro/ and inference/ is listed (by path or by name under its package)."""
+    layout = README.read_text().split("## Layout", 1)[1].split("```", 2)[1]
+    root = README.parent
+    for package in ("ltsgns_pyro", "inference"):
+        for path in sorted((root / package).rglob("*.py")):
+            if path.name == "__init__.py":
+                assert f"{path.parent.relative_to(root)}/" in layout or path.parent.name + "/" in layout, path
+                continue
+            rel = str(path.relative_to(root))
+            assert rel in layout or re.search(rf"(^|[\s,]){re.escape(path.name)}([\s,]|$)", layout, re.M), (
+                f"README Layout does not list {rel}"
+            )
