@@ -60,7 +60,7 @@ def check_model(ns: dict, out: str, path: Path) -> None:
 
 
 def check_prodmp(ns: dict, out: str, path: Path) -> None:
-    assert float(out.split("tensor(")[1].split(",")[0]) < 1e-5  # the comment says ~1e-6
+    assert abs(float(out.split("tensor(")[1].split(",")[0]) - 1.3e-6) < 0.05e-6  # the comment's value
     assert torch.allclose(ns["p"].phi_grid.amax(0), torch.ones(10, dtype=torch.float64))
 
 
@@ -143,3 +143,11 @@ def test_the_layout_block_names_every_module():
             assert rel in layout or re.search(rf"(^|[\s,]){re.escape(path.name)}([\s,]|$)", layout, re.M), (
                 f"README Layout does not list {rel}"
             )
+
+
+def test_benchmark_numbers_quoted_in_the_text_agree_with_the_table():
+    """A benchmark's key=value stated in prose and in the Benchmarks table is one measurement."""
+    text = README.read_text()
+    for key in ("prodmp_max_err",):
+        values = set(re.findall(rf"{key}=([0-9.e+-]+)", text))
+        assert len(values) == 1, f"README quotes {key} as {sorted(values)}"
