@@ -9,22 +9,24 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 _BELOW_MODELS = {
-    "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood"
+    "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood",
+    "seeding",
 }
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
     "scenes": set(),
+    "seeding": set(),
     "families": {"scenes"},
-    "data": {"families", "scenes"},
+    "data": {"families", "scenes", "seeding"},
     "viz": set(),
     "nn": set(),
     "likelihood": set(),
     "graph": {"families", "scenes"},
-    "tasks": {"graph", "data", "families", "scenes"},
-    "lazy_tasks": {"tasks", "graph", "data", "families", "scenes"},
-    "loader": {"lazy_tasks", "tasks", "graph", "data", "families", "scenes"},
-    "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
-    "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
+    "tasks": {"graph", "data", "families", "scenes", "seeding"},
+    "lazy_tasks": {"tasks", "graph", "data", "families", "scenes", "seeding"},
+    "loader": {"lazy_tasks", "tasks", "graph", "data", "families", "scenes", "seeding"},
+    "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
+    "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
     "evaluate": {"baselines", *_BELOW_MODELS},
     "train": {"evaluate", "baselines", *_BELOW_MODELS},
     "cli": {"train", "evaluate", "baselines", *_BELOW_MODELS},

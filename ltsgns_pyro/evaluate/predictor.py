@@ -19,11 +19,9 @@ from typing import Protocol
 import torch
 
 from inference import GMMGuide, SemtruxConfig
-from inference.rng import derive_seed
 from ltsgns_pyro.model import LTSGNS
+from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskBatch
-
-SEED_STREAM_PREDICT = 32  # derive_seed(seed, SEED_STREAM_PREDICT, stream, C, first task id): test-time z draws
 
 
 @dataclass
@@ -122,7 +120,7 @@ class LTSGNSPredictor:
 
     def _z(self, n: int, batch: TaskBatch, stream: int) -> torch.Tensor:
         ids = batch.task_ids.cpu()
-        key = derive_seed(self.seed, SEED_STREAM_PREDICT, stream, batch.context_size, int(ids[0]))
+        key = stream_seed(self.seed, Stream.PREDICT, stream, batch.context_size, int(ids[0]))
         g = torch.Generator().manual_seed(key)
         p = next(self.model.parameters())
         return self.guide.sample_latent(n, ids, g).to(device=p.device, dtype=p.dtype)
@@ -138,6 +136,6 @@ class LTSGNSPredictor:
             mean = self.model.predict(batch, self._z(num_samples, batch, 1), encoding=enc).mean(0)
             zc = self._z(self.calibration_samples, batch, 2)
             draws = self.model.predict(batch, zc, encoding=enc)
-            g = torch.Generator().manual_seed(derive_seed(self.seed, SEED_STREAM_PREDICT, 3, batch.context_size))
+            g = torch.Generator().manual_seed(stream_seed(self.seed, Stream.PREDICT, 3, batch.context_size))
             draws = draws + self.sigma * torch.randn(draws.shape, generator=g, dtype=draws.dtype).to(draws.device)
         return Prediction(single, mean, draws, inference_s, prediction_s)

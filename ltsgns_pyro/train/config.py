@@ -304,9 +304,8 @@ def load_config(path: str | Path) -> RunConfig:
 
 def _paper(task: str) -> RunConfig:
     return RunConfig(
-        model=ModelConfig(
-            latent=128, num_blocks=5, repeats=2, z_dim=8, decoder_hidden=128 if task == "plate" else 256,
-            num_basis=10, sigma=0.01,
+        model=ModelConfig.for_family(  # decoder width from the family (128 plate, 256 tissue)
+            task, latent=128, num_blocks=5, repeats=2, z_dim=8, num_basis=10, sigma=0.01
         ),
         data=DataConfig(task=task, num_anchors=30, batch_cost=60.0 if task == "plate" else 300.0),
         train=TrainConfig(epochs=1000, batches_per_epoch=500, lr=5e-4, z_samples=32, num_components=3, kl_bound=0.01),

@@ -25,11 +25,9 @@ import torch
 from pyro import poutine
 from pyro.infer import Trace_ELBO
 
-from inference.rng import derive_seed
+from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.train.components import LTSGNS, GMMGuide, TaskBatch, fast_target
 from ltsgns_pyro.train.config import TrainConfig
-
-SEED_STREAM_THETA = 31  # derive_seed(run seed, SEED_STREAM_THETA, step, stream): the θ step's z samples
 
 
 class DivergenceError(RuntimeError):
@@ -52,7 +50,7 @@ class StepStats:
 
 def step_seed(seed: int, step: int, stream: int = 0) -> int:
     """Seed of the θ step's z samples, a function of (run seed, global step) only: resumed runs redraw them."""
-    return derive_seed(seed, SEED_STREAM_THETA, step, stream)
+    return stream_seed(seed, Stream.THETA, step, stream)
 
 
 def batch_elbo(guide: GMMGuide, task_ids: torch.Tensor, reward: torch.Tensor) -> float:
