@@ -30,6 +30,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ltsgns_pyro.evaluate import LTSGNSPredictor, evaluate
+from ltsgns_pyro.tasks import BatchSpec
 from ltsgns_pyro.train.checkpoint import check_compatible, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from ltsgns_pyro.train.components import (
     LTSGNS,
@@ -42,6 +43,7 @@ from ltsgns_pyro.train.components import (
     semtrux_config,
 )
 from ltsgns_pyro.train.config import RunConfig
+from ltsgns_pyro.train.distributed import DistContext, broadcast_float, distributed_theta_step, setup, teardown
 from ltsgns_pyro.train.step import DivergenceError, theta_step
 
 METRICS = ("epoch", "step", "context_size", "batch_size", "loss", "elbo", "accept", "grad_norm", "semtrux_s",
@@ -62,23 +64,28 @@ class TrainResult:
     diverged: str | None = None
 
 
-def epoch_batches(tasks: TaskSet, cfg: RunConfig, epoch: int, seed: int) -> Iterator[TaskBatch]:
-    """The epoch's batches: one pass over all auxiliary tasks, or ``batches_per_epoch`` batches from
+def epoch_specs(tasks: TaskSet, cfg: RunConfig, epoch: int, seed: int) -> Iterator[BatchSpec]:
+    """The epoch's batches as specs: one pass over all auxiliary tasks, or ``batches_per_epoch`` batches from
     consecutive passes (each pass shuffled by (seed, epoch, pass))."""
     d = cfg.data
     kw = dict(batch_cost=d.batch_cost, context_range=(d.context_min, d.context_max), resample=d.resample, seed=seed)
     n = cfg.train.batches_per_epoch
     if n == 0:
-        yield from tasks.train_batches(epoch, **kw)
+        yield from tasks.train_plan(epoch, **kw)
         return
 
-    def passes() -> Iterator[TaskBatch]:
+    def passes() -> Iterator[BatchSpec]:
         p = 0
         while True:
-            yield from tasks.train_batches(epoch * 10_000 + p, **kw)
+            yield from tasks.train_plan(epoch * 10_000 + p, **kw)
             p += 1
 
     yield from islice(passes(), n)
+
+
+def epoch_batches(tasks: TaskSet, cfg: RunConfig, epoch: int, seed: int) -> Iterator[TaskBatch]:
+    """The epoch's batches (:func:`epoch_specs`, assembled)."""
+    return (spec.build(tasks) for spec in epoch_specs(tasks, cfg, epoch, seed))
 
 
 def make_guide(model: LTSGNS, num_tasks: int, cfg: RunConfig, seed: int) -> GMMGuide:
@@ -104,6 +111,16 @@ def validate(model: LTSGNS, val: TaskSet, cfg: RunConfig, seed: int) -> float:
     c = min(cfg.train.val_context, val.num_steps)
     res = evaluate([pred], val, [c], samples=1, batch_size=cfg.eval.batch_size, seed=seed)
     return float(res.rows[0]["rollout_mse"])
+
+
+class _NoCSV:
+    """The logs of ranks other than 0: nothing is written."""
+
+    def write(self, **values: float) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 class _CSV:
@@ -142,12 +159,36 @@ def train(
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> TrainResult:
-    """Meta-train LTS-GNS on ``DIR/{task}_train.h5`` (validation on ``{task}_val.h5``) into ``out_dir``."""
+    """Meta-train LTS-GNS on ``DIR/{task}_train.h5`` (validation on ``{task}_val.h5``) into ``out_dir``.
+
+    Under torchrun (``WORLD_SIZE`` > 1) the θ steps run data-parallel (:mod:`ltsgns_pyro.train.distributed`);
+    rank 0 alone writes ``out_dir`` and validates, every rank reads ``last.pt`` on resume.
+    """
+    ctx, device = setup(device)
+    try:
+        return _train(cfg, data_dir, out_dir, seed, device, resume, progress and ctx.is_main,
+                      log if ctx.is_main else (lambda s: None), ctx)
+    finally:
+        teardown(ctx)
+
+
+def _train(
+    cfg: RunConfig,
+    data_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    seed: int,
+    device: str,
+    resume: bool,
+    progress: bool,
+    log: Callable[[str], None],
+    ctx: DistContext,
+) -> TrainResult:
     out = Path(out_dir)
     last_path, best_path = out / "last.pt", out / "best.pt"
     if last_path.exists() and not resume:
         raise ValueError(f"{out} already holds a run (last.pt); pass --resume to continue it or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
     tasks = load_tasks(data_dir, cfg, "train", max_trajectories=cfg.data.max_train_trajectories)
     val = load_tasks(data_dir, cfg, "val", context="mesh", max_trajectories=cfg.data.max_val_trajectories)
     fingerprint = data_fingerprint(data_dir, cfg.data.task)
@@ -169,18 +210,23 @@ def train(
         epoch, step, step_in_epoch = ck["epoch"], ck["step"], ck["step_in_epoch"]
         best_val, last_val, wall0 = ck["best_val"], ck["last_val"], ck["wall_s"]
         log(f"resuming {out} at epoch {epoch}, step {step}")
-    tmp = out / "config.toml.tmp"
-    tmp.write_text(cfg.to_toml())
-    os.replace(tmp, out / "config.toml")
-    metrics = _CSV(out / "metrics.csv", METRICS, (lambda r: int(r["step"]) <= step) if ck else None)
-    # validation rows are written after `epoch` is counted complete: keep those of completed epochs only
-    vlog = _CSV(out / "validation.csv", VALIDATION, (lambda r: int(r["epoch"]) <= epoch) if ck else None)
+    if ctx.is_main:
+        tmp = out / "config.toml.tmp"
+        tmp.write_text(cfg.to_toml())
+        os.replace(tmp, out / "config.toml")
+        metrics = _CSV(out / "metrics.csv", METRICS, (lambda r: int(r["step"]) <= step) if ck else None)
+        # validation rows are written after `epoch` is counted complete: keep those of completed epochs only
+        vlog = _CSV(out / "validation.csv", VALIDATION, (lambda r: int(r["epoch"]) <= epoch) if ck else None)
+    else:  # other ranks write nothing
+        metrics = vlog = _NoCSV()
     t = cfg.train
     total = t.epochs * t.batches_per_epoch if t.batches_per_epoch else None
     bar = tqdm(total=total, initial=step if total else 0, desc="train", unit="step", disable=not progress)
     start = time.perf_counter()
 
     def checkpoint(path: Path, epoch_: int, in_epoch: int) -> None:
+        if not ctx.is_main:  # every rank holds the whole guide table (distributed.sync_rows): rank 0 writes it
+            return
         save_checkpoint(
             path,
             {
@@ -194,11 +240,14 @@ def train(
     diverged = None
     try:
         while epoch < t.epochs:
-            for i, batch in enumerate(epoch_batches(tasks, cfg, epoch, seed)):
+            for i, spec in enumerate(epoch_specs(tasks, cfg, epoch, seed)):
                 if i < step_in_epoch:
                     continue  # done before the checkpoint we resumed from
                 try:
-                    s = theta_step(model, guide, optimizer, batch.to(device), t, seed, step)
+                    if ctx.active:
+                        s = distributed_theta_step(model, guide, optimizer, spec, tasks, t, seed, step, device)
+                    else:
+                        s = theta_step(model, guide, optimizer, spec.build(tasks).to(device), t, seed, step)
                 except DivergenceError as e:
                     diverged = f"training diverged at epoch {epoch}: {e}; kept the last good checkpoint {last_path}"
                     log(diverged)
@@ -217,7 +266,7 @@ def train(
             epoch += 1
             if (t.validate_every and epoch % t.validate_every == 0) or epoch == t.epochs:
                 v0 = time.perf_counter()
-                last_val = validate(model, val, cfg, seed)
+                last_val = broadcast_float(ctx, validate(model, val, cfg, seed) if ctx.is_main else math.nan)
                 vlog.write(epoch=epoch, step=step, val_rollout_mse=last_val, val_s=time.perf_counter() - v0,
                            wall_s=wall0 + time.perf_counter() - start)
                 if not math.isfinite(last_val):

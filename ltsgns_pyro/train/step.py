@@ -62,6 +62,17 @@ def batch_elbo(guide: GMMGuide, task_ids: torch.Tensor, reward: torch.Tensor) ->
     return float((w * r).sum(-1).mean())
 
 
+def clip_and_step(model: LTSGNS, optimizer: torch.optim.Optimizer, cfg: TrainConfig, step: int) -> float:
+    """Clip the θ gradients to ``cfg.grad_clip`` (0: no clipping), check them, take the Adam step; the norm."""
+    params = [p for p in model.parameters() if p.grad is not None]
+    clip = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, clip))
+    if not torch.isfinite(torch.tensor(grad_norm)):
+        raise DivergenceError(f"step {step}: θ gradient norm is {grad_norm} (NaN/Inf); parameters not updated")
+    optimizer.step()
+    return grad_norm
+
+
 def theta_step(
     model: LTSGNS,
     guide: GMMGuide,
@@ -98,12 +109,7 @@ def theta_step(
     if not torch.isfinite(loss):
         raise DivergenceError(f"step {step}: θ loss is {float(loss.detach())} (NaN/Inf); parameters not updated")
     loss.backward()
-    params = [p for p in model.parameters() if p.grad is not None]
-    clip = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
-    grad_norm = float(torch.nn.utils.clip_grad_norm_(params, clip))
-    if not torch.isfinite(torch.tensor(grad_norm)):
-        raise DivergenceError(f"step {step}: θ gradient norm is {grad_norm} (NaN/Inf); parameters not updated")
-    optimizer.step()
+    grad_norm = clip_and_step(model, optimizer, cfg, step)
     return StepStats(
         loss=float(loss.detach()),
         elbo=elbo,
