@@ -70,6 +70,7 @@ class ModelConfig:
     basis: str = "phase"  # ProDMP RBFs in the phase (Li et al. 2023) or "time" (SPEC §4)
     tau_min: float = 0.3
     tau_range: float = 3.0
+    decoder_init_scale: float = 1.0  # NodeDecoder output_init_scale: initial weight/goal outputs × this
 
     @classmethod
     def for_family(cls, name: str, **overrides: Any) -> ModelConfig:
@@ -94,6 +95,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.prior: expected 'normal' or 'gmm', got {self.prior!r}")
         if self.sigma <= 0:
             raise ValueError(f"ModelConfig.sigma: must be positive, got {self.sigma}")
+        if not self.decoder_init_scale > 0:
+            raise ValueError(f"ModelConfig.decoder_init_scale: must be positive, got {self.decoder_init_scale}")
         if self.tau_min <= 0 or self.tau_range <= 0:
             raise ValueError(f"ModelConfig.tau_min/tau_range: must be positive, got {self.tau_min}, {self.tau_range}")
         for name in ("latent", "num_blocks", "repeats", "decoder_hidden", "num_basis"):
@@ -132,6 +135,7 @@ class LTSGNS(PyroModule):
             split_first_layer=cfg.split_first_layer,
             tau_min=cfg.tau_min,
             tau_range=cfg.tau_range,
+            output_init_scale=cfg.decoder_init_scale,
         )
         self.head = TrajectoryHead(
             ProDMP(num_basis=cfg.num_basis, auto_scale=cfg.auto_scale, basis=cfg.basis, tau_min=cfg.tau_min)

@@ -159,3 +159,22 @@ def test_export_xdmf_readable(tmp_path):
     np.testing.assert_allclose(points[:, :2] + point_data["displacement"][:, :2], tr.mesh_pos[3])
     assert cells[0].data.shape == tr.faces.shape
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".export")]
+
+
+def test_generation_runs_blas_single_threaded(monkeypatch):
+    """A generation job runs its scene with one BLAS thread (small dense solves; threaded OpenBLAS on a loaded
+    machine made them ~30x slower), whatever the process default is."""
+    from threadpoolctl import threadpool_info
+
+    import ltsgns_pyro.data.generate as gen
+
+    seen = []
+
+    class Fake:
+        def generator(self, seed, nu):
+            seen.extend(p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas")
+            return "trajectory"
+
+    monkeypatch.setattr(gen, "family", lambda task: Fake())
+    assert gen._generate_one(("plate", 0, "train", 0, "discrete", None)) == ("trajectory", [])
+    assert seen and all(n == 1 for n in seen)

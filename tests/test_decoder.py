@@ -128,3 +128,17 @@ def test_z_free_decoder() -> None:
     assert out.weights.shape == (B, N, D, 10)
     with pytest.raises(ValueError):
         make_decoder()(h, None)
+
+
+def test_output_init_scale_scales_weight_and_goal_rows_only() -> None:
+    """With the same seed, ``output_init_scale`` = s multiplies the weight/goal outputs of the untrained decoder
+    by exactly s (last layer linear in its rows); tau keeps its initial values."""
+    h, z = inputs()
+    ref, small = make_decoder()(h, z), make_decoder(output_init_scale=0.01)(h, z)
+    torch.testing.assert_close(small.weights, 0.01 * ref.weights)
+    torch.testing.assert_close(small.goal, 0.01 * ref.goal)
+    torch.testing.assert_close(small.tau, ref.tau)
+    with pytest.raises(ValueError, match="output_init_scale"):
+        make_decoder(output_init_scale=0.0)
+    with pytest.raises(ValueError, match="decoder_init_scale"):
+        ModelConfig(decoder_init_scale=-1.0)

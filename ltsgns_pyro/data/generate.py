@@ -12,6 +12,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
 from tqdm.auto import tqdm
 
 from inference.rng import derive_seed
@@ -38,7 +39,17 @@ def trajectory_seed(base_seed: int, split: str, index: int, attempt: int = 0) ->
 
 
 def _generate_one(job: tuple[str, int, str, int, str | float, int | None]) -> tuple[Trajectory, list[tuple[int, str]]]:
-    """One trajectory; a draw the simulator rejects (SimulationError) is replaced by the next derived seed."""
+    """One trajectory; a draw the simulator rejects (SimulationError) is replaced by the next derived seed.
+
+    BLAS runs single-threaded here: the scenes' dense solves are small (the plate's 144×144 Cholesky), and a
+    multi-threaded OpenBLAS on a loaded 2-core machine made each factorisation ~0.5 s instead of ~1 ms (one
+    plate trajectory 43 s against 1.4 s, measured); the worker processes already give the parallelism.
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _generate_one_unlimited(job)
+
+
+def _generate_one_unlimited(job: tuple[str, int, str, int, str | float, int | None]) -> tuple[Trajectory, list]:
     task, base_seed, split, index, nu, substeps = job
     rejected = []
     for attempt in range(MAX_ATTEMPTS):

@@ -37,6 +37,9 @@ class NodeDecoder(nn.Module):
     -> Linear(hidden, D (W + 1) + 1)`` with ``num_hidden_layers`` hidden layers (default 2) of width
     ``hidden`` (``ModelConfig.decoder_hidden``). ``tau = tau_min + tau_range * sigmoid(o)`` with ``tau_min`` /
     ``tau_range`` required (their one home is ``ModelConfig``: 0.3 + 3 sigmoid(o)).
+    ``output_init_scale`` multiplies the initial output rows of the weights and the goal (not tau): with the
+    auto-scaled basis (columns peak at 1) torch's default init predicts displacements of O(0.5) in normalised
+    coordinates, ~200× the plate's mean squared motion; a small scale starts near the anchor state.
     ``z_dim = 0`` gives a z-free decoder (MGN(MP)); then pass ``z=None``.
 
     ``forward(h, z, batch=None)``:
@@ -49,6 +52,7 @@ class NodeDecoder(nn.Module):
     def __init__(
         self, *, latent: int = 128, z_dim: int = 8, hidden: int = 128, out_dim: int, num_basis: int = 10,
         num_hidden_layers: int = 2, split_first_layer: bool = True, tau_min: float, tau_range: float,
+        output_init_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if num_hidden_layers < 1:
@@ -58,6 +62,11 @@ class NodeDecoder(nn.Module):
         self.first = nn.Linear(latent + z_dim, hidden)
         self.hidden_layers = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(num_hidden_layers - 1))
         self.out = nn.Linear(hidden, out_dim * (num_basis + 1) + 1)
+        if not output_init_scale > 0:
+            raise ValueError(f"output_init_scale must be positive, got {output_init_scale}")
+        with torch.no_grad():  # weight and goal rows only; the tau row keeps its scale
+            self.out.weight[:-1].mul_(output_init_scale)
+            self.out.bias[:-1].mul_(output_init_scale)
 
     def first_layer(
         self, h: torch.Tensor, z: torch.Tensor | None, batch: torch.Tensor | None = None
