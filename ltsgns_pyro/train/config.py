@@ -316,10 +316,13 @@ def _paper(task: str) -> RunConfig:
 
 def _cpu(task: str) -> RunConfig:
     """Sized for a 2-core laptop: a smaller MPN, few anchors per trajectory (so that every training task's
-    posterior is updated often), 3 adaptive SEMTRUX iterations per θ step instead of 1 fixed-ε one."""
+    posterior is updated often), 3 adaptive SEMTRUX iterations per θ step instead of 1 fixed-ε one; the decoder's
+    initial weight/goal outputs × 0.01 (untrained predictions near the anchor state, not ~200× "nothing moves")."""
     plate = task == "plate"
     return RunConfig(
-        model=ModelConfig(latent=64, num_blocks=3, repeats=1, decoder_hidden=64, num_basis=10, sigma=0.01),
+        model=ModelConfig(
+            latent=64, num_blocks=3, repeats=1, decoder_hidden=64, num_basis=10, sigma=0.01, decoder_init_scale=0.01
+        ),
         data=DataConfig(
             task=task, num_anchors=5, batch_cost=30.0 if plate else 20.0, max_train_trajectories=60,
             max_val_trajectories=10,
@@ -335,7 +338,9 @@ def _cpu(task: str) -> RunConfig:
 def _tiny() -> RunConfig:
     """The main job's model (``ltsgns run``): a few minutes on 2 cores."""
     return RunConfig(
-        model=ModelConfig(latent=32, num_blocks=2, repeats=1, decoder_hidden=32, num_basis=10, sigma=0.01),
+        model=ModelConfig(
+            latent=32, num_blocks=2, repeats=1, decoder_hidden=32, num_basis=10, sigma=0.01, decoder_init_scale=0.01
+        ),
         data=DataConfig(task="plate", num_anchors=3, batch_cost=20.0, max_val_trajectories=4),
         train=TrainConfig(
             epochs=25, batches_per_epoch=40, lr=2e-3, samples_per_component=10, semtrux_variant="SEMTRUX",
