@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 from ltsgns_pyro import cli
 from ltsgns_pyro.data import generate as gen
@@ -53,7 +54,9 @@ def test_rejected_draws_are_replaced_and_recorded(tmp_path, monkeypatch):
     f = TrajectoryFile(tmp_path / "plate_train.h5")
     assert f[1].seed == gen.trajectory_seed(1, "train", 1, attempt=1)
     assert list(f.attrs["rejected_seeds"]) == [bad]
-    np.testing.assert_array_equal(f[1].mesh_pos, f.normalization.apply(real(f[1].seed).mesh_pos))
+    with threadpool_limits(limits=1, user_api="blas"):  # generation jobs run BLAS single-threaded (bit-identical)
+        direct = real(f[1].seed).mesh_pos
+    np.testing.assert_array_equal(f[1].mesh_pos, f.normalization.apply(direct))
 
 
 def test_show_and_export(plate_dir, tmp_path):
