@@ -26,6 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
+from ltsgns_pyro.evaluate.metrics import rollout_mse  # noqa: E402
 from ltsgns_pyro.train.components import load_tasks  # noqa: E402
 from ltsgns_pyro.train.evaluation import model_from_checkpoint  # noqa: E402
 from ltsgns_pyro.train.loop import load_run, make_predictor  # noqa: E402
@@ -61,7 +62,7 @@ def latent_sources(run: str, data: str, contexts: tuple[int, ...], seed: int = 0
                     "nothing_moves": batch.anchor_pos.unsqueeze(1).expand_as(truth),
                 }
             for k, p in preds.items():
-                sums[k] += ((p - truth) ** 2).mean(dim=(1, 2, 3)).sum().item()
+                sums[k] += rollout_mse(p, truth, batch.target_steps).sum().item()
             count += b
         out[c] = {k: v / count for k, v in sums.items()}
     return out
