@@ -93,12 +93,28 @@ def _run_config(args: argparse.Namespace):
     return load_config(args.config) if args.config else preset(args.preset)
 
 
+def _baseline_config(args: argparse.Namespace):
+    from ltsgns_pyro.baselines import load_baseline_config, preset
+
+    if (args.config is None) == (args.preset is None):
+        raise ValueError("give exactly one of --config FILE or --preset NAME")
+    return load_baseline_config(args.config) if args.config else preset(args.preset)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    """Meta-train a model (SPEC §7) into RUN; ``--resume`` continues from RUN/last.pt."""
+    """Meta-train a model (SPEC §7) into RUN; ``--resume`` continues from RUN/last.pt (baselines: checkpoint.pt)."""
     from ltsgns_pyro.train import train
 
     torch_threads(args.threads)
-    r = train(_run_config(args), args.data, args.out, seed=args.seed, device=args.device, resume=args.resume,
+    if args.method != "ltsgns":
+        from ltsgns_pyro.train.baseline_run import train_baseline_run
+
+        b = train_baseline_run(_baseline_config(args), args.data, args.out, seed=args.seed, method=args.method,
+                               device=args.device, resume=args.resume, progress=not args.quiet)
+        print(f"method={args.method} steps={b.steps} loss={b.last_loss:.4g} wall_s={b.wall_s:.1f} out={b.out_dir}")
+        return 0
+    r = train(_run_config(args), args.data, args.out, seed=0 if args.seed is None else args.seed,
+              device=args.device, resume=args.resume,
               progress=not args.quiet)
     print(f"epochs={r.epochs} steps={r.steps} best_val_mse={r.best_val:.4g} wall_s={r.wall_s:.1f} out={r.out_dir}")
     return 3 if r.diverged else 0
@@ -142,14 +158,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
 
     t = sub.add_parser("train", help="meta-train LTS-GNS on DIR/{task}_{train,val}.h5 (SPEC §7)")
-    t.add_argument("--config", default=None, help="TOML run config")
+    t.add_argument("--method", default="ltsgns", choices=["ltsgns", "mgn", "mgn-m", "mgn-mp"],
+                   help="LTS-GNS or a baseline (SPEC §7)")
+    t.add_argument("--config", default=None, help="TOML run config (baselines: ltsgns_pyro.baselines config)")
     t.add_argument("--preset", default=None, help="named preset: plate-paper, tissue-paper, plate-cpu, tissue-cpu, "
-                   "plate-tiny")
+                   "plate-tiny; baselines {mgn,mgn-m,mgn-mp}-{plate,tissue}-{paper,cpu,tiny}")
     t.add_argument("--data", required=True, help="data folder")
     t.add_argument("--out", required=True, help="run folder (checkpoints, metrics.csv)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=None, help="seed (default 0; baselines: the config's seed)")
     t.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    t.add_argument("--resume", action="store_true", help="continue from RUN/last.pt")
+    t.add_argument("--resume", action="store_true", help="continue from RUN/last.pt (baselines: RUN/checkpoint.pt)")
     t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
@@ -162,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--context-type", default="mesh", choices=["mesh", "pointcloud"])
     v.add_argument("--iters", type=int, default=None, help="SEMTRUX iterations (default: the config's, 100)")
     v.add_argument("--samples", type=int, default=None, help="samples of the posterior-predictive mean")
-    v.add_argument("--method", default="ltsgns", help="predictor to evaluate beside 'nothing moves'")
+    v.add_argument("--method", default=None, help="predictor to evaluate beside 'nothing moves' (default: the run's, "
+                   "ltsgns or the baseline's)")
     v.add_argument("--out", default=None, help="output folder (default RUN/eval_{split}_{context-type})")
     v.add_argument("--threads", type=int, default=None)
     v.add_argument("--quiet", action="store_true")

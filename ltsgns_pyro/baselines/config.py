@@ -16,8 +16,15 @@ and size:
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
 from typing import Any
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli backport
+    import tomli as tomllib
 
 from ltsgns_pyro.baselines.mesh_model import MGNConfig
 from ltsgns_pyro.model import ModelConfig
@@ -80,6 +87,24 @@ class BaselineConfig:
         """Plain nested dict (checkpoints, TOML)."""
         return asdict(self)
 
+    def to_toml(self) -> str:
+        """The config as TOML that :func:`baseline_config_from_dict` reads back to an equal config (``None``
+        values are left out: they are the defaults)."""
+        def value(v: Any) -> str:
+            if isinstance(v, bool):
+                return "true" if v else "false"
+            if isinstance(v, str):
+                return json.dumps(v)
+            if isinstance(v, (list, tuple)):
+                return "[" + ", ".join(value(x) for x in v) + "]"
+            return repr(v)
+
+        d = self.to_dict()
+        lines = [f"{k} = {value(v)}" for k, v in d.items() if not isinstance(v, dict) and v is not None]
+        for sec in ("mgn", "mp"):
+            lines += ["", f"[{sec}]", *(f"{k} = {value(v)}" for k, v in d[sec].items() if v is not None)]
+        return "\n".join(lines) + "\n"
+
     @classmethod
     def from_dict(cls, d: dict[str, Any], source: str = "config") -> BaselineConfig:
         """Inverse of :meth:`to_dict`; an unknown key is an error naming it and ``source``."""
@@ -94,6 +119,50 @@ class BaselineConfig:
         mgn = build(MGNConfig, dict(top.pop("mgn", {})), "mgn")
         mp = build(ModelConfig, dict(top.pop("mp", {})), "mp")
         return build(cls, {**top, "mgn": mgn, "mp": mp}, "baseline")
+
+
+def baseline_config_from_dict(doc: dict[str, Any], source: str = "<dict>") -> BaselineConfig:
+    """A config from a TOML-style document: optional top-level ``preset = "mgn-plate-tiny"``, then top-level
+    :class:`BaselineConfig` fields and ``[mgn]`` / ``[mp]`` tables overriding single fields of the preset.
+    An unknown key is an error naming it and ``source``; a bad value names the field."""
+    doc = {k: dict(v) if isinstance(v, dict) else v for k, v in doc.items()}
+    base: dict[str, Any] = {}
+    if "preset" in doc:
+        name = doc.pop("preset")
+        try:
+            base = preset(str(name)).to_dict()
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
+    for sec in ("mgn", "mp"):
+        if sec in doc and not isinstance(doc[sec], dict):
+            raise ValueError(f"{source}: {sec!r} must be a table")
+        base[sec] = {**base.get(sec, {}), **doc.pop(sec, {})}
+    merged = {**base, **doc}
+    if "method" not in merged or "task" not in merged:
+        raise ValueError(f"{source}: give 'preset' or both 'method' and 'task'")
+    try:
+        return BaselineConfig.from_dict(merged, source=source)
+    except (TypeError, ValueError) as e:
+        if str(e).startswith(source):
+            raise
+        raise ValueError(f"{source}: {e}") from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file as a dict; a missing file or bad TOML is an error naming the file (also used by
+    :func:`ltsgns_pyro.train.load_config`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML: {e}") from None
+
+
+def load_baseline_config(path: str | Path) -> BaselineConfig:
+    """Read a TOML baseline config (see :func:`baseline_config_from_dict`); errors name the file."""
+    return baseline_config_from_dict(read_toml(path), str(path))
 
 
 def preset(name: str) -> BaselineConfig:

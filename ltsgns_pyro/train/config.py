@@ -27,11 +27,6 @@ from typing import Any
 
 from ltsgns_pyro.model import ModelConfig
 
-try:  # Python >= 3.11
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10 with the tomli backport
-    import tomli as tomllib
-
 SEMTRUX_VARIANTS = ("SEMTRUX", "SEMTRUX_FIXED", "SAMTRUX", "SEMTRUX_STATIC")
 
 
@@ -292,14 +287,9 @@ def config_from_dict(doc: dict[str, Any], source: str = "<dict>", base: RunConfi
 
 def load_config(path: str | Path) -> RunConfig:
     """Read a TOML run config (see the module docstring); errors name the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
-    return config_from_dict(doc, str(path))
+    from ltsgns_pyro.baselines.config import read_toml
+
+    return config_from_dict(read_toml(path), str(path))
 
 
 def _paper(task: str) -> RunConfig:

@@ -2,8 +2,11 @@
 (the method under test and the "nothing moves" reference), run :func:`ltsgns_pyro.evaluate.evaluate` and
 write ``eval.csv``, ``eval.json`` and the figures.
 
-Methods are looked up in :data:`METHODS` (name -> builder ``(model, tasks, cfg, args) -> Predictor``), so a
-baseline adds one entry.
+Methods are looked up in :data:`METHODS` (name -> builder ``(model, tasks, cfg, seed) -> Predictor``). A baseline
+run (``RUN/checkpoint.pt``, ``ltsgns train --method mgn|mgn-m|mgn-mp``) goes through the same path: its
+``model`` is the loaded :class:`~ltsgns_pyro.baselines.TrainResult`, its builder a
+:class:`~ltsgns_pyro.evaluate.BaselineTaskPredictor`, and its ``cfg`` a :class:`RunConfig` with the baseline's
+task and the default eval section (context sizes only choose the test batches; the baselines ignore the context).
 """
 
 from __future__ import annotations
@@ -16,10 +19,21 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from ltsgns_pyro.evaluate import EvalResult, NothingMovesPredictor, Predictor, evaluate, write_results
+from ltsgns_pyro.baselines import TrainResult as BaselineTrainResult
+from ltsgns_pyro.baselines import load_baseline
+from ltsgns_pyro.baselines.train import CHECKPOINT_NAME
+from ltsgns_pyro.evaluate import (
+    BaselineTaskPredictor,
+    EvalResult,
+    NothingMovesPredictor,
+    Predictor,
+    evaluate,
+    write_results,
+)
 from ltsgns_pyro.evaluate.figures import write_figures
+from ltsgns_pyro.train.baseline_run import is_baseline_run
 from ltsgns_pyro.train.components import LTSGNS, TaskSet, build_model, load_tasks
-from ltsgns_pyro.train.config import RunConfig
+from ltsgns_pyro.train.config import DataConfig, RunConfig
 from ltsgns_pyro.train.loop import load_run, make_predictor
 
 
@@ -27,7 +41,13 @@ def _ltsgns(model: LTSGNS, tasks: TaskSet, cfg: RunConfig, seed: int) -> Predict
     return make_predictor(model, len(tasks), cfg, seed)
 
 
-METHODS: dict[str, Callable[[LTSGNS, TaskSet, RunConfig, int], Predictor]] = {"ltsgns": _ltsgns}
+def _baseline(trained: BaselineTrainResult, tasks: TaskSet, cfg: RunConfig, seed: int) -> Predictor:
+    return BaselineTaskPredictor(trained, tasks, device=next(trained.model.parameters()).device)
+
+
+METHODS: dict[str, Callable[[Any, TaskSet, RunConfig, int], Predictor]] = {
+    "ltsgns": _ltsgns, "mgn": _baseline, "mgn-m": _baseline, "mgn-mp": _baseline,
+}
 
 
 def model_from_checkpoint(tasks: TaskSet, cfg: RunConfig, ck: dict[str, Any], device: str = "cpu") -> LTSGNS:
@@ -49,14 +69,27 @@ def evaluate_run(
     samples: int | None = None,
     out_dir: str | os.PathLike | None = None,
     progress: bool = True,
-    method: str = "ltsgns",
+    method: str | None = None,
     seed: int = 0,
     device: str = "cpu",
 ) -> EvalResult:
-    """Evaluate ``run_dir``'s best checkpoint on ``DIR/{task}_{split}.h5``; outputs in ``out_dir``."""
-    if method not in METHODS:
+    """Evaluate ``run_dir``'s best checkpoint (a baseline run: its ``checkpoint.pt``) on ``DIR/{task}_{split}.h5``;
+    outputs in ``out_dir``. ``method`` defaults to the run's (``ltsgns`` or the baseline's); another is refused."""
+    if method is not None and method not in METHODS:
         raise ValueError(f"--method: unknown method {method!r}; known: {sorted(METHODS)}")
-    cfg, ck = load_run(run_dir)
+    if is_baseline_run(run_dir):
+        trained = load_baseline(run_dir, device=device)
+        if method is not None and method != trained.config.method:
+            raise ValueError(f"--method {method}: {run_dir} is a {trained.config.method!r} run")
+        method = trained.config.method
+        cfg = RunConfig(data=DataConfig(task=trained.config.task))
+        model, step = trained, trained.step
+    else:
+        if method is not None and method != "ltsgns":
+            raise ValueError(f"--method {method}: {run_dir} is an LTS-GNS run (no {CHECKPOINT_NAME})")
+        method = "ltsgns"
+        cfg, ck = load_run(run_dir)
+        model, step = None, ck["step"]
     e = cfg.eval
     e = replace(
         e,
@@ -66,7 +99,8 @@ def evaluate_run(
     )
     cfg = replace(cfg, eval=e)
     tasks = load_tasks(data_dir, cfg, split, context=context_type)
-    model = model_from_checkpoint(tasks, cfg, ck, device)
+    if model is None:
+        model = model_from_checkpoint(tasks, cfg, ck, device)
     predictors = [METHODS[method](model, tasks, cfg, seed), NothingMovesPredictor()]
     n_batches = -(-len(tasks) // e.batch_size) * len(e.contexts) * len(predictors)
     with tqdm(total=n_batches, desc=f"evaluate {split}", disable=not progress) as bar:
@@ -74,7 +108,7 @@ def evaluate_run(
                           progress=bar)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval_{split}_{context_type}"
     meta = {"run": str(run_dir), "data": str(data_dir), "split": split, "context_type": context_type,
-            "iters": e.iters, "samples": e.samples, "checkpoint_step": ck["step"], "method": method}
+            "iters": e.iters, "samples": e.samples, "checkpoint_step": step, "method": method}
     write_results(result, out, meta)
     write_figures(result, out, method=method)
     return result
