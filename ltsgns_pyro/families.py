@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Literal
 
-from ltsgns_pyro.scenes import generate_plate, generate_tissue
+from ltsgns_pyro.scenes import generate_plate, generate_tissue, plate_prescribed_for_seed, tissue_prescribed_for_seed
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
 
@@ -53,6 +53,8 @@ class TaskFamily:
             ``"all"`` (every recorded node, e.g. a recorded 3D surface).
         sigma: observation noise of the likelihood used for inference.
         model_preset: overrides of ``ltsgns_pyro.model.ModelConfig`` fields for this family.
+        prescribed_for_seed: ``seed -> [N] bool`` prescribed-node mask of the scene of ``seed`` (the reader
+            derives the mask of data files written before it was stored), or None.
     """
 
     name: str
@@ -67,6 +69,7 @@ class TaskFamily:
     surface: Literal["outline", "all"]
     sigma: float = 0.01
     model_preset: Mapping[str, Any] = field(default_factory=dict)
+    prescribed_for_seed: Callable[[int], Any] | None = None
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -94,6 +97,7 @@ FAMILIES: dict[str, TaskFamily] = {
             points_per_cloud=600,
             collider_occludes=True,
             surface="outline",
+            prescribed_for_seed=plate_prescribed_for_seed,
         ),
         TaskFamily(
             name="tissue",
@@ -106,6 +110,7 @@ FAMILIES: dict[str, TaskFamily] = {
             points_per_cloud=850,
             collider_occludes=False,
             surface="all",
+            prescribed_for_seed=tissue_prescribed_for_seed,
         ),
     )
 }

@@ -38,6 +38,9 @@ def fake_plate(seed: int, steps: int = 10, n: int = 4, scale: float = 0.8) -> Tr
     squash = 1 - 0.2 * t * (pos[None, :, 1:2] + 1) / 2
     mesh_pos = np.concatenate([pos[None, :, :1] * (1 + 0.1 * t), pos[None, :, 1:2] * squash], 2)
     mesh_pos = mesh_pos + 0.001 * rng.normal(size=mesh_pos.shape)
+    prescribed = np.zeros(n * n, dtype=bool)
+    prescribed[:n] = True  # the bottom row is fixed, as the plate's
+    mesh_pos[:, prescribed] = mesh_pos[:1, prescribed]
     d0, dfaces = disk(np.array([0.1 * rng.normal(), scale + 0.25]), 0.2)
     coll = d0[None] + np.array([0.0, -0.02])[None, None] * np.arange(steps + 1)[:, None, None]
     return Trajectory(
@@ -51,4 +54,5 @@ def fake_plate(seed: int, steps: int = 10, n: int = 4, scale: float = 0.8) -> Tr
         youngs_modulus=5000.0,
         seed=seed,
         params={"radius": 0.2},
+        prescribed=prescribed,
     )

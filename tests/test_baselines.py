@@ -82,7 +82,10 @@ def test_noisy_target_is_corrected_back_to_the_true_next_state():
     g = torch.Generator().manual_seed(3)
     noisy, target = noisy_training_pair(state, nxt, 0.01, g)
     eps = noisy.pos - state.pos
-    assert abs(float(eps.std()) - 0.01) < 0.001 and abs(float(eps.mean())) < 0.003  # 320 draws: 5 standard errors
+    free = state.free()
+    assert int((~free).sum()) == 10 * 4 and float(eps[~free].abs().max()) == 0.0  # prescribed nodes: no noise
+    e = eps[free]
+    assert abs(float(e.std()) - 0.01) < 0.001 and abs(float(e.mean())) < 0.003  # 240 draws: ~4 standard errors
     torch.testing.assert_close(noisy.prev, state.prev, rtol=0, atol=0)  # only the current positions move
     torch.testing.assert_close(target, (nxt - state.pos) - eps, rtol=0, atol=1e-15)
     torch.testing.assert_close(model.integrate(noisy, model.target_norm(target)), nxt, rtol=0, atol=1e-12)

@@ -14,6 +14,9 @@ DeepMind's ``cloth_model`` is around ``core_model``:
   (ν range [−0.9, 0.49]).
 * **Output**: per mesh node the next position increment ``Δ = x_{t+1} − x_t`` (a velocity per frame);
   integrator ``x_{t+1} = x_t + Δ``; kinematic nodes are not predicted, they follow the recorded path.
+* **Prescribed mesh nodes** (``MeshState.prescribed``: plate bottom row, tissue base and gripped patch)
+  carry a flag node feature, get no training noise, are left out of the loss and of the target
+  normaliser, and follow their recorded path in the rollout (MeshGraphNets' mask of non-normal nodes).
 * **Normalisers** (:class:`~ltsgns_pyro.baselines.normalizer.OnlineNormalizer`) of node features, edge
   features and targets: running mean/std, accumulated by :meth:`MeshStepModel.loss` in training mode,
   frozen after ``norm_max_updates`` updates, std floored at ``norm_epsilon``.
@@ -84,11 +87,12 @@ def noisy_training_pair(
     """Training input and noise-corrected target (see the module docstring).
 
     Returns ``(noisy_state, target)`` with ``noisy_state.pos = x_t + ε`` (``ε ~ N(0, noise_std²)`` drawn
-    from ``generator`` on the CPU, so a seed fixes it on any device) and ``target = x_{t+1} − x̃_t``:
-    ``noisy_state.pos + target == next_pos`` for every draw.
+    from ``generator`` on the CPU, so a seed fixes it on any device; zero on prescribed nodes) and
+    ``target = x_{t+1} − x̃_t``: ``noisy_state.pos + target == next_pos`` for every draw.
     """
     if noise_std > 0:
         eps = torch.randn(state.pos.shape, generator=generator, dtype=torch.float64)
+        eps = eps * state.free().cpu().unsqueeze(-1)  # prescribed nodes stay on their recorded path
         state = replace(state, pos=state.pos + (noise_std * eps).to(state.pos))
     return state, next_pos - state.pos
 
@@ -111,7 +115,8 @@ class MeshStepModel(nn.Module):
         self.spec, self.config = spec, config or MGNConfig()
         cfg = self.config
         self.builder = BatchGraphBuilder(spec, edges, collider_faces)
-        self.node_dim = spec.node_dim + (spec.dim if cfg.velocity_input else 0) + (1 if cfg.use_material else 0)
+        # + 1: the prescribed-node flag (MeshGraphNets' node type of mesh nodes with a scripted path)
+        self.node_dim = spec.node_dim + 1 + (spec.dim if cfg.velocity_input else 0) + (1 if cfg.use_material else 0)
         self.core = EncodeProcessDecode(
             self.node_dim, spec.edge_dim, spec.dim, latent=cfg.latent, num_blocks=cfg.num_blocks,
             repeats=cfg.repeats, decoder_hidden=cfg.decoder_hidden, decoder_layers=cfg.decoder_layers,
@@ -136,7 +141,8 @@ class MeshStepModel(nn.Module):
         vel = state.collider_next - state.collider if has else None
         g = self.builder(state.rest, state.pos, state.collider if has else None, vel)
         per = g.node_features.shape[0] // b
-        parts = [g.node_features.view(b, per, -1)]
+        flag = state.prescribed.to(state.pos.dtype) if state.prescribed is not None else state.pos.new_zeros(b, n)
+        parts = [g.node_features.view(b, per, -1), torch.cat([flag, flag.new_zeros(b, per - n)], 1).unsqueeze(2)]
         if self.config.velocity_input:
             mesh_vel = state.pos - state.prev
             parts.append(torch.cat([mesh_vel, mesh_vel.new_zeros(b, per - n, d)], 1))
@@ -159,12 +165,17 @@ class MeshStepModel(nn.Module):
 
     # ---- loss and integrator ------------------------------------------------------------------------
     def loss(self, state: MeshState, next_pos: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One-step MSE on normalised, noise-corrected targets; in training mode the normalisers accumulate."""
+        """One-step MSE on normalised, noise-corrected targets over the free (not prescribed) mesh nodes; in
+        training mode the normalisers accumulate (the target normaliser on free nodes only)."""
         noisy, target = noisy_training_pair(state, next_pos, self.config.noise_std if self.training else 0.0, generator)
+        free = state.free()
         if self.training:
-            self.target_norm.update(target)
+            self.target_norm.update(target[free])
         out = self(noisy, accumulate=self.training)
-        return ((out - self.target_norm(target)) ** 2).mean()
+        err = ((out - self.target_norm(target)) ** 2)[free]
+        if err.numel() == 0:
+            raise ValueError("MeshStepModel.loss: every mesh node of the batch is prescribed")
+        return err.mean()
 
     def integrate(self, state: MeshState, output: torch.Tensor) -> torch.Tensor:
         """Next mesh positions ``x_t + Δ`` from a normalised output ``[B, N, D]`` (first-order integrator)."""

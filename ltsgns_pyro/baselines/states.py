@@ -28,6 +28,8 @@ class MeshState:
         collider: ``[B, M, D]`` kinematic positions now.
         collider_next: ``[B, M, D]`` kinematic positions at the next frame (the recorded path).
         nu: ``[B]`` Poisson's ratio (read only by MGN(M)).
+        prescribed: ``[B, N]`` bool, mesh nodes whose path the simulator prescribes (fixed base, gripped
+            patch; ``Trajectory.prescribed``), or None (every node free).
     """
 
     rest: torch.Tensor
@@ -36,6 +38,13 @@ class MeshState:
     collider: torch.Tensor
     collider_next: torch.Tensor
     nu: torch.Tensor
+    prescribed: torch.Tensor | None = None
+
+    def free(self) -> torch.Tensor:
+        """``[B, N]`` bool, the nodes MGN predicts (not prescribed)."""
+        if self.prescribed is None:
+            return torch.ones(self.pos.shape[:2], dtype=torch.bool, device=self.pos.device)
+        return ~self.prescribed
 
     @property
     def num_graphs(self) -> int:
@@ -50,6 +59,7 @@ class TrajectoryTensors:
         task: task family name (``"plate"``, ``"tissue"``).
         mesh_pos: ``[B, T+1, N, D]``; collider_pos: ``[B, T+1, M, D]``; nu: ``[B]``.
         edges: ``[E, 2]`` mesh edges and collider_faces ``[Fc, 3]``, shared by all trajectories.
+        prescribed: ``[B, N]`` bool prescribed-node masks (``Trajectory.prescribed_mask``).
     """
 
     task: str
@@ -58,6 +68,7 @@ class TrajectoryTensors:
     nu: torch.Tensor
     edges: np.ndarray
     collider_faces: np.ndarray
+    prescribed: torch.Tensor | None = None
 
     @classmethod
     def from_trajectories(
@@ -84,6 +95,7 @@ class TrajectoryTensors:
             nu=torch.as_tensor([float(t.poisson_ratio) for t in trajs], **f),
             edges=np.asarray(first.edges),
             collider_faces=np.asarray(first.collider_faces),
+            prescribed=torch.as_tensor(np.stack([t.prescribed_mask for t in trajs]), device=device),
         )
 
     @property
@@ -112,4 +124,5 @@ class TrajectoryTensors:
             collider=self.collider_pos[traj, step],
             collider_next=self.collider_pos[traj, step + 1],
             nu=self.nu[traj],
+            prescribed=None if self.prescribed is None else self.prescribed[traj],
         )

@@ -1,6 +1,6 @@
 """HDF5 storage of trajectories (SPEC §2): one file per task and split, atomic writes, strict reads.
 
-File layout (``schema_version`` 1)::
+File layout (``schema_version`` 2)::
 
     /                         attrs: format="ltsgns-pyro", schema_version, generator_version, task, split,
                                      base_seed, nu_mode, num_trajectories, norm_center [D], norm_scale,
@@ -10,6 +10,7 @@ File layout (``schema_version`` 1)::
     /traj_00000/edges         [E, 2] int64
     /traj_00000/collider_pos  [T+1, M, D] (plate)  or  gripper_pos (tissue): TaskFamily.kinematic_name
     /traj_00000/collider_faces[Fc, 3] int64 (families with TaskFamily.stores_collider_faces: plate)
+    /traj_00000/prescribed    [N] uint8: 1 for nodes the simulator prescribes (Trajectory.prescribed)
     /traj_00000/poisson_ratio, youngs_modulus, seed    scalars
     /traj_00000               attrs: the scalar scene parameters
 
@@ -18,6 +19,10 @@ Array datasets are chunked along their first axis (frames for positions) in chun
 (the lazy :class:`ltsgns_pyro.lazy_tasks.LazyTaskSet`). Positions are stored in world units; the per-task
 normalisation to [-1, 1] (an isotropic scale around a per-axis centre, computed on the training split and
 shared by all splits) is stored in the root attributes and applied by the reader (:class:`TrajectoryFile`).
+
+Schema 1 files (no ``prescribed``) are still read: the mask is derived from the stored seed's scene
+(``TaskFamily.prescribed_for_seed``, no simulation) when the file's ``generator_version`` is this code's; a
+schema 1 file of another generator version is refused with a message to regenerate it.
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ from ltsgns_pyro.families import FAMILIES, family
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
 FORMAT = "ltsgns-pyro"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: /traj_*/prescribed (prescribed-node mask)
+READABLE_SCHEMAS = (1, 2)
 GENERATOR_VERSION = "3"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
@@ -144,6 +150,7 @@ def write_trajectories(
                 _create(g, fam.kinematic_name, tr.collider_pos.astype(np.float64))
                 if fam.stores_collider_faces:
                     _create(g, "collider_faces", tr.collider_faces.astype(np.int64))
+                _create(g, "prescribed", tr.prescribed_mask.astype(np.uint8))
                 g.create_dataset("poisson_ratio", data=float(tr.poisson_ratio))
                 g.create_dataset("youngs_modulus", data=float(tr.youngs_modulus))
                 g.create_dataset("seed", data=int(tr.seed))
@@ -178,10 +185,17 @@ class TrajectoryFile:
         if attrs.get("format") != FORMAT:
             raise DatasetError(f"{self.path}: not an ltsgns-pyro data file (root attribute 'format' missing or wrong)")
         version = attrs.get("schema_version")
-        if version != SCHEMA_VERSION:
+        if version not in READABLE_SCHEMAS:
             raise DatasetError(
-                f"{self.path}: schema_version {version} is not supported (this code reads {SCHEMA_VERSION});"
+                f"{self.path}: schema_version {version} is not supported (this code reads {READABLE_SCHEMAS});"
                 " regenerate the data with `ltsgns generate`"
+            )
+        self.schema_version = int(version)
+        if version == 1 and str(attrs.get("generator_version")) != GENERATOR_VERSION:
+            raise DatasetError(
+                f"{self.path}: schema_version 1 file of generator_version {attrs.get('generator_version')} stores "
+                f"no prescribed-node mask and its scenes cannot be rebuilt by this code (generator_version "
+                f"{GENERATOR_VERSION}); regenerate the data with `ltsgns generate`"
             )
         self.task = str(attrs["task"])
         if self.task not in FAMILIES:
@@ -238,6 +252,18 @@ class TrajectoryFile:
             g = f[self._names[index]]
             return {k: tuple(g[k].shape) for k in g.keys()}
 
+    def _prescribed(self, g: h5py.Group, name: str) -> np.ndarray:
+        """The stored mask, or (schema 1) the mask of the stored seed's scene."""
+        if "prescribed" in g:
+            return g["prescribed"][()].astype(bool)
+        if self.schema_version >= 2:
+            raise DatasetError(f"{self.path}: group {name} lacks dataset 'prescribed'")
+        derive = family(self.task).prescribed_for_seed
+        if derive is None:
+            raise DatasetError(f"{self.path}: schema_version 1 file of task {self.task!r}: no prescribed-node mask "
+                               "can be derived; regenerate the data with `ltsgns generate`")
+        return np.asarray(derive(int(g["seed"][()])), dtype=bool)
+
     def _read(self, index: int, handle: h5py.File | None = None) -> Trajectory:
         name = self._names[index]
         kin = family(self.task).kinematic_name
@@ -259,6 +285,7 @@ class TrajectoryFile:
                     youngs_modulus=float(g["youngs_modulus"][()]),
                     seed=int(g["seed"][()]),
                     params={k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()},
+                    prescribed=self._prescribed(g, name),
                 )
             except OSError as e:
                 raise DatasetError(f"{self.path}: group {name} cannot be read (truncated file?): {e}") from e

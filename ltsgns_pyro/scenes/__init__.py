@@ -18,16 +18,26 @@ from .effects import (
 )
 from .elasticity import CorotationalP1, lame_parameters
 from .integrator import SimulationResult, Simulator, simulate
-from .plate import build_plate_scene, generate_plate
+from .plate import build_plate_scene, generate_plate, plate_prescribed, plate_prescribed_for_seed
 from .registry import EFFECTS, effect_class
 from .scene import EffectSpec, Scene, SimulationError
-from .tissue import build_tissue_scene, generate_tissue, tissue_youngs_modulus
+from .tissue import (
+    build_tissue_scene,
+    generate_tissue,
+    tissue_prescribed,
+    tissue_prescribed_for_seed,
+    tissue_youngs_modulus,
+)
 from .trajectory import TASKS, Trajectory
 
 GENERATORS = {"plate": generate_plate, "tissue": generate_tissue}
 DEFAULT_SPLITS = {"plate": (675, 135, 135), "tissue": (600, 120, 120)}
 
 __all__ = [
+    "plate_prescribed",
+    "plate_prescribed_for_seed",
+    "tissue_prescribed",
+    "tissue_prescribed_for_seed",
     "DEFAULT_SPLITS", "EFFECTS", "GENERATORS", "TASKS",
     "CorotationalP1", "DiskContact", "Effect", "EffectSpec", "Elasticity", "FixedNodes", "Gravity",
     "KinematicNodes", "LumpedMass", "RayleighDamping", "Scene", "SimulationError", "SimulationResult",

@@ -86,6 +86,20 @@ def build_plate_scene(seed: int, nu: str | float = "discrete", substeps: int | N
     return scene, params
 
 
+def plate_prescribed(scene: Scene) -> np.ndarray:
+    """``[N]`` bool mask of the recorded nodes in the scene's ``boundary`` sets (the recorded mesh is the
+    simulated one; the bottom row is fixed)."""
+    mask = np.zeros(len(scene.nodes), dtype=bool)
+    for nodes in scene.boundary.values():
+        mask[np.asarray(nodes)] = True
+    return mask
+
+
+def plate_prescribed_for_seed(seed: int) -> np.ndarray:
+    """:func:`plate_prescribed` of the scene of ``seed`` (no simulation; for files written before the mask)."""
+    return plate_prescribed(build_plate_scene(seed)[0])
+
+
 def generate_plate(seed: int, nu: str | float = "discrete", substeps: int | None = None,
                   num_steps: int = PLATE_STEPS) -> Trajectory:
     """Simulate one Deformable Plate trajectory (50 steps after the initial state), deterministic in seed.
@@ -104,6 +118,7 @@ def generate_plate(seed: int, nu: str | float = "discrete", substeps: int | None
         task="plate", mesh_pos=res.positions, faces=cells, edges=edges_from_cells(cells),
         collider_pos=res.tracks["disk_contact"], collider_faces=disk_mesh(params["collider_radius"])[1],
         poisson_ratio=scene.poisson_ratio, youngs_modulus=scene.youngs_modulus, seed=int(seed), params=params,
+        prescribed=plate_prescribed(scene),
     )
     traj.validate()
     return traj

@@ -89,6 +89,22 @@ def build_tissue_scene(seed: int, nu: str | float = "discrete", substeps: int | 
     return scene, params
 
 
+def tissue_prescribed(scene: Scene) -> np.ndarray:
+    """``[361]`` bool mask of the recorded mid-surface nodes in the scene's ``boundary`` sets (the clamped base
+    row and the gripped patch, which moves with the gripper)."""
+    per_layer = N_SIDE * N_SIDE
+    mask = np.zeros(per_layer, dtype=bool)
+    for nodes in scene.boundary.values():
+        nodes = np.asarray(nodes) - MID_LAYER * per_layer
+        mask[nodes[(nodes >= 0) & (nodes < per_layer)]] = True
+    return mask
+
+
+def tissue_prescribed_for_seed(seed: int) -> np.ndarray:
+    """:func:`tissue_prescribed` of the scene of ``seed`` (the geometry does not depend on ν; no simulation)."""
+    return tissue_prescribed(build_tissue_scene(seed)[0])
+
+
 def generate_tissue(seed: int, nu: str | float = "discrete", substeps: int | None = None,
                    num_steps: int = TISSUE_STEPS) -> Trajectory:
     """Simulate one Tissue Manipulation trajectory (100 steps after the initial state), deterministic in seed.
@@ -108,7 +124,7 @@ def generate_tissue(seed: int, nu: str | float = "discrete", substeps: int | Non
     traj = Trajectory(
         task="tissue", mesh_pos=mid, faces=faces, edges=edges_from_cells(faces), collider_pos=grip,
         collider_faces=np.zeros((0, 3), dtype=np.int64), poisson_ratio=scene.poisson_ratio,
-        youngs_modulus=scene.youngs_modulus, seed=int(seed), params=params,
+        youngs_modulus=scene.youngs_modulus, seed=int(seed), params=params, prescribed=tissue_prescribed(scene),
     )
     traj.validate()
     return traj

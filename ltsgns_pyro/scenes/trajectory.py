@@ -31,6 +31,9 @@ class Trajectory:
         youngs_modulus: E of the material.
         seed: the seed the trajectory was generated from (regeneration gives identical arrays).
         params: scalar scene parameters (shape ids, radius, velocity, ...), for storage as attributes.
+        prescribed: ``[N]`` bool, the recorded mesh nodes whose path the simulator prescribes (the scene's
+            ``boundary`` sets on the recorded mesh: plate bottom row fixed; tissue base fixed and the gripped
+            patch moving with the gripper), or None for a trajectory without one (no node prescribed).
     """
 
     task: str
@@ -43,11 +46,18 @@ class Trajectory:
     youngs_modulus: float
     seed: int
     params: dict[str, float | int | str] = field(default_factory=dict)
+    prescribed: np.ndarray | None = None
 
     @property
     def num_steps(self) -> int:
         """T, the number of recorded steps after the initial state."""
         return int(self.mesh_pos.shape[0]) - 1
+
+    @property
+    def prescribed_mask(self) -> np.ndarray:
+        """``[N]`` bool: :attr:`prescribed`, or all False when the trajectory has none."""
+        n = int(self.mesh_pos.shape[1])
+        return np.zeros(n, dtype=bool) if self.prescribed is None else np.asarray(self.prescribed, dtype=bool)
 
     @property
     def dim(self) -> int:
@@ -68,6 +78,11 @@ class Trajectory:
                 raise ValueError(f"Trajectory.{name}: expected [*, {width}], got {arr.shape}")
             if arr.size and (arr.min() < 0 or arr.max() >= n):
                 raise ValueError(f"Trajectory.{name}: indices must lie in [0, {n}), got [{arr.min()}, {arr.max()}]")
+        if self.prescribed is not None and (
+            np.asarray(self.prescribed).shape != (n,) or np.asarray(self.prescribed).dtype != bool
+        ):
+            raise ValueError(f"Trajectory.prescribed: expected a bool mask [{n}], got "
+                             f"{np.asarray(self.prescribed).dtype} {np.asarray(self.prescribed).shape}")
         if not np.isfinite(self.mesh_pos).all():
             raise ValueError("Trajectory.mesh_pos: contains NaN or Inf")
         if not np.isfinite(self.collider_pos).all():
