@@ -172,12 +172,7 @@ def build_graph(
     e = torch.as_tensor(np.asarray(edges), dtype=torch.long)
     if e.numel() and (e.min() < 0 or e.max() >= n):
         raise ValueError(f"build_graph: edges index nodes outside [0, {n})")
-    src = torch.cat([e[:, 0], e[:, 1]])
-    dst = torch.cat([e[:, 1], e[:, 0]])
-    index = [torch.stack([src, dst])]
-    feats = [_edge_features(rest[dst] - rest[src], 0, spec, now[dst] - now[src])]
-    node_type = torch.zeros(n, dtype=torch.long)
-    vel = torch.zeros(n, spec.dim, dtype=torch.float64)
+    c = cv = None
     if spec.has_collider:
         if collider_now is None or collider_vel is None:
             raise ValueError("build_graph: the spec has a collider but no collider positions/velocity were given")
@@ -186,37 +181,16 @@ def build_graph(
             raise ValueError(f"build_graph: collider positions/velocity must be [M, {spec.dim}], got {tuple(c.shape)}")
         if not (torch.isfinite(c).all() and torch.isfinite(cv).all()):
             raise ValueError("build_graph: collider positions contain NaN or Inf")
-        m = c.shape[0]
-        types = spec.edge_types
-        if spec.collider_edges and collider_faces is not None and len(collider_faces):
-            ce = torch.as_tensor(edges_from_cells(np.asarray(collider_faces)), dtype=torch.long)
-            cs, cd = torch.cat([ce[:, 0], ce[:, 1]]), torch.cat([ce[:, 1], ce[:, 0]])
-            rel = c[cd] - c[cs]
-            index.append(torch.stack([cs, cd]) + n)
-            feats.append(_edge_features(rel, types.index("collider"), spec, rel))
-        # kinematic <-> mesh by radius, at most max_neighbors nearest mesh nodes per kinematic node
-        d = torch.cdist(c, now)
-        k = min(spec.max_neighbors, n)
-        dist, nearest = d.topk(k, dim=1, largest=False)
-        keep = dist < spec.radius
-        ci = torch.arange(m).unsqueeze(1).expand(m, k)[keep]
-        mi = nearest[keep]
-        rel = now[mi] - c[ci]
-        index.append(torch.stack([ci + n, mi]))
-        feats.append(_edge_features(rel, types.index("to_mesh"), spec, rel))
-        index.append(torch.stack([mi, ci + n]))
-        feats.append(_edge_features(-rel, types.index("from_mesh"), spec, -rel))
-        node_type = torch.cat([node_type, torch.ones(m, dtype=torch.long)])
-        vel = torch.cat([vel, cv])
-    onehot = torch.nn.functional.one_hot(node_type, len(spec.node_types)).to(torch.float64)
-    node_features = torch.cat([onehot, vel], 1) if spec.has_collider else onehot
+        c, cv = c.unsqueeze(0), cv.unsqueeze(0)
+    # one code path: the batched builder with B = 1, in float64, cast at the end
+    g = BatchGraphBuilder(spec, e, collider_faces)(rest.unsqueeze(0), now.unsqueeze(0), c, cv)
     return Graph(
-        node_features=node_features.to(dtype),
-        edge_index=torch.cat(index, 1),
-        edge_features=torch.cat(feats, 0).to(dtype),
-        node_type=node_type,
-        node_ptr=torch.tensor([0, node_type.numel()]),
-        num_mesh_nodes=torch.tensor([n]),
+        node_features=g.node_features.to(dtype),
+        edge_index=g.edge_index,
+        edge_features=g.edge_features.to(dtype),
+        node_type=g.node_type,
+        node_ptr=g.node_ptr,
+        num_mesh_nodes=g.num_mesh_nodes,
     )
 
 
@@ -325,8 +299,8 @@ def radius_pairs(
 class BatchGraphBuilder:
     """Batched graphs of one mesh topology built with torch ops only (no NumPy round trip), SPEC §3.
 
-    Gives, per graph, exactly the nodes, edges and features of :func:`build_graph` (test:
-    ``tests/test_graph_torch.py``), but for ``B`` states at once and on any positions: the rest frame and
+    :func:`build_graph` is this builder with ``B = 1`` (both tested against an independent brute-force
+    reference: ``tests/test_graph_torch.py``); it builds ``B`` states at once and on any positions: the rest frame and
     the mesh and collider edge index are fixed at construction, the world-space features and the
     kinematic↔mesh radius edges are recomputed on every call from the current (e.g. predicted)
     positions, on their device and in their dtype. Used by the MGN rollouts (``ltsgns_pyro.baselines``).

@@ -70,3 +70,23 @@ def test_tiny_train_and_rollout_beats_nothing_moves(method):
     assert torch.isfinite(pred).all() and pred.shape == truth.shape
     assert float(m["rollout_mse"].mean()) < 0.7 * float(still["rollout_mse"].mean())
     assert float(m["last_mse"].mean()) < float(still["last_mse"].mean())
+
+
+def test_max_wall_s_stops_training_and_a_resume_may_extend_it(tmp_path, monkeypatch):
+    import ltsgns_pyro.baselines.train as train_mod
+
+    class Clock:  # every perf_counter call advances 1 s: each optimiser step costs exactly 1 s of wall time
+        now = 0.0
+
+        @classmethod
+        def perf_counter(cls):
+            cls.now += 1.0
+            return cls.now
+
+    monkeypatch.setattr(train_mod, "time", Clock)
+    cfg = replace(preset("mgn-plate-tiny"), num_steps=50, max_wall_s=3.5, checkpoint_every=100)
+    res = train_baseline(cfg, TRAIN, out_dir=tmp_path)
+    assert res.step == 4 and res.wall_s == pytest.approx(4.0)  # steps start while wall_s < 3.5
+    assert load_baseline(tmp_path).step == 4  # the final checkpoint is written on the wall-time stop
+    more = train_baseline(replace(cfg, max_wall_s=6.0), TRAIN, out_dir=tmp_path)
+    assert more.step == 6

@@ -1,4 +1,5 @@
-"""Torch-native batched graph builder (SPEC §3): equals ``build_graph`` per graph, also on moved positions."""
+"""Torch-native batched graph builder (SPEC §3): it and ``build_graph`` (the builder with B = 1) equal an
+independent brute-force reference per graph, also on moved positions."""
 
 from __future__ import annotations
 
@@ -8,6 +9,42 @@ import torch
 from fakes import fake_plate
 
 from ltsgns_pyro.graph import BatchGraphBuilder, GraphSpec, build_graph, radius_pairs, unbatch_graphs
+from ltsgns_pyro.scenes.mesh import edges_from_cells
+
+
+def brute_force_graph(spec, rest, now, edges, coll, vel, collider_faces):
+    """SPEC §3 spelled out with Python loops: (edge_index [2, E], edge_features [E, F], node_features)."""
+    types = list(spec.edge_types)
+    n, m = len(rest), len(coll)
+
+    def feat(kind, rel, world):
+        row = [1.0 if t == kind else 0.0 for t in types] + list(rel) + [float(np.linalg.norm(rel))]
+        if spec.world_edges:
+            row += list(world) + [float(np.linalg.norm(world))]
+        return row
+
+    pairs, rows = [], []
+    directed = [(int(a), int(b)) for a, b in edges] + [(int(b), int(a)) for a, b in edges]
+    for s_, d_ in directed:
+        pairs.append((s_, d_))
+        rows.append(feat("mesh", rest[d_] - rest[s_], now[d_] - now[s_]))
+    ce = edges_from_cells(np.asarray(collider_faces))
+    for s_, d_ in [(int(a), int(b)) for a, b in ce] + [(int(b), int(a)) for a, b in ce]:
+        pairs.append((n + s_, n + d_))
+        rows.append(feat("collider", coll[d_] - coll[s_], coll[d_] - coll[s_]))
+    near = []
+    for c in range(m):
+        dist = [float(np.linalg.norm(now[j] - coll[c])) for j in range(n)]
+        order = sorted(range(n), key=lambda j: dist[j])[: spec.max_neighbors]
+        near += [(c, j) for j in order if dist[j] < spec.radius]
+    for c, j in near:
+        pairs.append((n + c, j))
+        rows.append(feat("to_mesh", now[j] - coll[c], now[j] - coll[c]))
+    for c, j in near:
+        pairs.append((j, n + c))
+        rows.append(feat("from_mesh", coll[c] - now[j], coll[c] - now[j]))
+    nodes = [[1.0, 0.0, 0.0, 0.0] for _ in range(n)] + [[0.0, 1.0, *vel[c]] for c in range(m)]
+    return torch.tensor(pairs).T, torch.tensor(rows, dtype=torch.float64), torch.tensor(nodes, dtype=torch.float64)
 
 
 def _states(trajs, frame, jitter=0.0, seed=0):
@@ -32,12 +69,14 @@ def test_batched_torch_builder_equals_build_graph(world_edges, jitter):
     parts = unbatch_graphs(g)
     radius_edges = 0
     for b, tr in enumerate(trajs):
-        ref = build_graph(spec, rest[b], now[b], tr.edges, coll[b], vel[b], tr.collider_faces, dtype=torch.float64)
-        torch.testing.assert_close(parts[b].edge_index, ref.edge_index, rtol=0, atol=0)
-        torch.testing.assert_close(parts[b].edge_features, ref.edge_features, rtol=0, atol=1e-12)
-        torch.testing.assert_close(parts[b].node_features, ref.node_features, rtol=0, atol=0)
-        torch.testing.assert_close(parts[b].node_type, ref.node_type)
-        radius_edges += int((ref.edge_features[:, 2] == 1).sum())
+        index, efeat, nfeat = brute_force_graph(spec, rest[b], now[b], tr.edges, coll[b], vel[b], tr.collider_faces)
+        one = build_graph(spec, rest[b], now[b], tr.edges, coll[b], vel[b], tr.collider_faces, dtype=torch.float64)
+        for got in (parts[b], one):
+            torch.testing.assert_close(got.edge_index, index, rtol=0, atol=0)
+            torch.testing.assert_close(got.edge_features, efeat, rtol=0, atol=1e-12)
+            torch.testing.assert_close(got.node_features, nfeat, rtol=0, atol=0)
+            assert got.node_type.tolist() == [0] * len(rest[b]) + [1] * len(coll[b])
+        radius_edges += int((efeat[:, 2] == 1).sum())
     assert radius_edges > 0  # the state really has collider-mesh edges
 
 

@@ -7,8 +7,9 @@
   regresses the z = 0 prediction of the whole future (:func:`~ltsgns_pyro.baselines.mgn_mp.mgn_mp_loss`).
 
 Determinism: the initial parameters come from ``config.seed``; step ``k``'s draws (pairs, anchor, noise)
-from ``numpy.random.default_rng([seed, k])`` only, so nothing but parameters, optimiser state and step
-counter needs saving. Checkpoints (``OUT/checkpoint.pt``, written to a temporary file and renamed) hold
+from ``numpy.random.default_rng(derive_seed(seed, SEED_STREAM_BASELINE, k))`` only (the project's named
+seed streams, ``inference.rng``), so nothing but parameters, optimiser state and step counter needs saving.
+Checkpoints (``OUT/checkpoint.pt``, written to a temporary file and renamed) hold
 config, data fingerprint, mesh topology, parameters with normaliser buffers, Adam state, step, training
 wall time and the loss history; a run resumed from one continues bit-identically (same thread count).
 A resume may extend the run (``num_steps``, ``max_wall_s``); one with any other config field or data set
@@ -31,6 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from inference.rng import derive_seed
 from ltsgns_pyro.baselines.config import BaselineConfig
 from ltsgns_pyro.baselines.mesh_model import MeshStepModel
 from ltsgns_pyro.baselines.mgn_mp import future_batch, mgn_mp_loss
@@ -43,6 +45,7 @@ from ltsgns_pyro.tasks import TaskSet
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_FORMAT = "ltsgns-baseline-checkpoint"
 CHECKPOINT_VERSION = 1
+SEED_STREAM_BASELINE = 41  # derive_seed(config.seed, SEED_STREAM_BASELINE, step): step's pairs, anchor and noise
 
 
 @dataclass
@@ -175,7 +178,7 @@ class _StepLoss:
 
     def __call__(self, model: nn.Module, step: int) -> torch.Tensor:
         cfg = self.config
-        rng = np.random.default_rng([cfg.seed, step])
+        rng = np.random.default_rng(derive_seed(cfg.seed, SEED_STREAM_BASELINE, step))
         if cfg.method == "mgn-mp":
             size = min(cfg.batch_size, self.num_trajectories)
             traj = np.sort(rng.choice(self.num_trajectories, size=size, replace=False))
