@@ -12,7 +12,8 @@ MGN's normalisers filled with the batch's statistics so its rollout moves like a
 
 Times are per trajectory (batch time / B), the median of ``--repeats`` runs, under ``torch.no_grad``.
 Usage: ``python benchmarks/bench_rollout.py [--quick] [--batch B] [--repeats R] [--threads N] [--device D]``.
-Last line (the tissue task): ``ltsgns_s=A mgn_s=B mgn_over_ltsgns=R fem_over_ltsgns=Q``.
+Last line (the tissue task): ``ltsgns_s=A mgn_s=B mgn_over_ltsgns=R fem_over_ltsgns=Q mgn_over_ltsgns_with_encoder=W``
+(``W``: MGN over LTS-GNS with the encoder pass included).
 """
 
 from __future__ import annotations
@@ -118,7 +119,8 @@ def main() -> None:
     r = rows["tissue"]
     print(
         f"ltsgns_s={r['ltsgns_s']:.5f} mgn_s={r['mgn_s']:.4f} mgn_over_ltsgns={r['mgn_s'] / r['ltsgns_s']:.1f} "
-        f"fem_over_ltsgns={r['fem_s'] / r['ltsgns_s']:.0f}"
+        f"fem_over_ltsgns={r['fem_s'] / r['ltsgns_s']:.0f} "
+        f"mgn_over_ltsgns_with_encoder={r['mgn_s'] / r['ltsgns_enc_s']:.1f}"
     )
 
 
