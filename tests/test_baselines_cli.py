@@ -35,6 +35,10 @@ def test_cli_train_and_evaluate_a_baseline(method, data_dir, tmp_path, capsys):
     assert cli.main(args) == 2 and "--resume" in capsys.readouterr().err  # an existing run needs --resume
     cfg.write_text(f'preset = "{method}-plate-tiny"\nnum_steps = 8\ncheckpoint_every = 3\nlog_every = 3\n')
     assert cli.main([*args, "--resume"]) == 0 and load_baseline(run).step == 8
+    assert load_baseline_config(run / "config.toml").num_steps == 8
+    cfg.write_text(f'preset = "{method}-plate-tiny"\nnum_steps = 9\nlr = 0.5\ncheckpoint_every = 3\nlog_every = 3\n')
+    assert cli.main([*args, "--resume"]) == 2 and "lr" in capsys.readouterr().err  # refused, naming the field
+    assert load_baseline_config(run / "config.toml").num_steps == 8  # config.toml still the run's
     out = tmp_path / "ev"
     assert cli.main(["evaluate", str(run), "--data", str(data_dir), "--context", "1,5", "--out", str(out),
                      "--quiet"]) == 0

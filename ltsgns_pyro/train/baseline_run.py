@@ -29,6 +29,12 @@ class BaselineRunResult:
     last_loss: float
 
 
+def _write_config(out: Path, cfg: BaselineConfig) -> None:
+    tmp = out / "config.toml.tmp"
+    tmp.write_text(cfg.to_toml())
+    os.replace(tmp, out / "config.toml")
+
+
 def is_baseline_run(run_dir: str | os.PathLike) -> bool:
     """True when ``run_dir`` holds a baseline checkpoint (``checkpoint.pt``) rather than LTS-GNS's ``last.pt``."""
     return (Path(run_dir) / CHECKPOINT_NAME).is_file()
@@ -58,10 +64,10 @@ def train_baseline_run(
         raise ValueError(f"{out} holds an LTS-GNS run (last.pt); choose another --out")
     trajs = list(TrajectoryFile(split_path(data_dir, cfg.task, "train")))
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "config.toml.tmp"
-    tmp.write_text(cfg.to_toml())
-    os.replace(tmp, out / "config.toml")
+    if not (out / CHECKPOINT_NAME).exists():
+        _write_config(out, cfg)  # a resume rewrites it only once train_baseline has accepted the config
     res: TrainResult = train_baseline(cfg, trajs, out_dir=out, resume=resume, device=device, progress=progress)
+    _write_config(out, cfg)
     lines = ["step,loss,wall_s", *(f"{h['step']},{h['loss']:.6g},{h['wall_s']:.6g}" for h in res.history)]
     tmp = out / "history.csv.tmp"
     tmp.write_text("\n".join(lines) + "\n")
