@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Literal
 
-from ltsgns_pyro.scenes import generate_plate, generate_tissue
+from ltsgns_pyro.scenes import generate_plate, generate_tissue, plate_prescribed_for_seed, tissue_prescribed_for_seed
 from ltsgns_pyro.scenes.plate import NU_RANGE
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
@@ -56,6 +56,8 @@ class TaskFamily:
         nu_range: the range of Poisson's ratio ν in the family's data (``nu="uniform"`` draws from it);
             MGN(M) maps ν from it to [-1, 1].
         model_preset: overrides of ``ltsgns_pyro.model.ModelConfig`` fields for this family.
+        prescribed_for_seed: ``seed -> [N] bool`` prescribed-node mask of the scene of ``seed`` (the reader
+            derives the mask of data files written before it was stored), or None.
     """
 
     name: str
@@ -71,6 +73,7 @@ class TaskFamily:
     sigma: float = 0.01
     nu_range: tuple[float, float] = NU_RANGE
     model_preset: Mapping[str, Any] = field(default_factory=dict)
+    prescribed_for_seed: Callable[[int], Any] | None = None
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -100,6 +103,7 @@ FAMILIES: dict[str, TaskFamily] = {
             points_per_cloud=600,
             collider_occludes=True,
             surface="outline",
+            prescribed_for_seed=plate_prescribed_for_seed,
         ),
         TaskFamily(
             name="tissue",
@@ -113,6 +117,7 @@ FAMILIES: dict[str, TaskFamily] = {
             collider_occludes=False,
             surface="all",
             model_preset={"decoder_hidden": 256},  # paper App. table / SPEC §4: decoder width 256 for tissue
+            prescribed_for_seed=tissue_prescribed_for_seed,
         ),
     )
 }

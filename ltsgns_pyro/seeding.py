@@ -34,6 +34,7 @@ class Stream(IntEnum):
     PRIOR = 21  # model: () -> the fixed random GMM prior's means
     THETA = 31  # train.step: (step, stream) -> the θ step's z samples
     PREDICT = 32  # evaluate.predictor: (stream, C, first task id) -> test-time z draws and predictive noise
+    BASELINE = 41  # baselines.train: (step) -> a step's training pairs, anchor and input noise
 
 
 #: stream ids of :func:`inference.rng.task_normal` (per task and step): GMM initialisation, SEMTRUX samples

@@ -22,7 +22,7 @@ def test_streams_are_distinct_and_keep_their_values():
     # the values are part of the data format (GENERATOR_VERSION): these are the ones the data were made with
     assert {m.name: m.value for m in Stream} == {
         "TRAJECTORY": 1, "TRAIN_EPOCH": 11, "FIXED_CONTEXT": 12, "TEST_CONTEXT": 13, "CLOUD": 14, "PRIOR": 21,
-        "THETA": 31, "PREDICT": 32,
+        "THETA": 31, "PREDICT": 32, "BASELINE": 41,
     }
 
 

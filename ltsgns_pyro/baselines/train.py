@@ -7,8 +7,9 @@
   regresses the z = 0 prediction of the whole future (:func:`~ltsgns_pyro.baselines.mgn_mp.mgn_mp_loss`).
 
 Determinism: the initial parameters come from ``config.seed``; step ``k``'s draws (pairs, anchor, noise)
-from ``numpy.random.default_rng([seed, k])`` only, so nothing but parameters, optimiser state and step
-counter needs saving. Checkpoints (``OUT/checkpoint.pt``, written to a temporary file and renamed) hold
+from ``numpy.random.default_rng(stream_seed(seed, Stream.BASELINE, k))`` only (the project's named
+seed streams, ``ltsgns_pyro.seeding``), so nothing but parameters, optimiser state and step counter needs saving.
+Checkpoints (``OUT/checkpoint.pt``, written to a temporary file and renamed) hold
 config, data fingerprint, mesh topology, parameters with normaliser buffers, Adam state, step, training
 wall time and the loss history; a run resumed from one continues bit-identically (same thread count).
 A resume may extend the run (``num_steps``, ``max_wall_s``); one with any other config field or data set
@@ -38,6 +39,7 @@ from ltsgns_pyro.baselines.states import TrajectoryTensors
 from ltsgns_pyro.graph import AnchorGraphBuilder, GraphSpec
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.scenes.trajectory import Trajectory
+from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskSet
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -175,7 +177,7 @@ class _StepLoss:
 
     def __call__(self, model: nn.Module, step: int) -> torch.Tensor:
         cfg = self.config
-        rng = np.random.default_rng([cfg.seed, step])
+        rng = np.random.default_rng(stream_seed(cfg.seed, Stream.BASELINE, step))
         if cfg.method == "mgn-mp":
             size = min(cfg.batch_size, self.num_trajectories)
             traj = np.sort(rng.choice(self.num_trajectories, size=size, replace=False))
