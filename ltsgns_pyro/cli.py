@@ -1,4 +1,4 @@
-"""Command line interface: ``ltsgns {run,train,evaluate,generate,show,export}``."""
+"""Command line interface: ``ltsgns {run,train,evaluate,experiment,generate,show,export}``."""
 
 from __future__ import annotations
 
@@ -130,6 +130,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """Run (or resume) an experiment grid: OUT/results.csv, OUT/summary.md, OUT/figures/."""
+    from ltsgns_pyro.experiment import load_experiment, run_experiment
+
+    torch_threads(args.threads)
+    results = run_experiment(load_experiment(args.file), args.out, progress=not args.quiet)
+    print(f"results={results} summary={results.parent / 'summary.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ltsgns", description="Latent Task-Specific Graph Network Simulators on Pyro")
     sub = p.add_subparsers(dest="command", required=True)
@@ -167,6 +177,13 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--threads", type=int, default=None)
     v.add_argument("--quiet", action="store_true")
     v.set_defaults(func=cmd_evaluate)
+
+    x = sub.add_parser("experiment", help="a resumable grid of (method, seed, context type) runs from a TOML file")
+    x.add_argument("file", help="experiment TOML (see experiments/)")
+    x.add_argument("--out", required=True, help="output folder (results.csv, summary.md, figures/, runs/, data/)")
+    x.add_argument("--threads", type=int, default=None)
+    x.add_argument("--quiet", action="store_true")
+    x.set_defaults(func=cmd_experiment)
 
     g = sub.add_parser("generate", help="simulate a data set: DIR/{task}_{train,val,test}.h5")
     g.add_argument("task", choices=sorted(FAMILIES), help="task family (ltsgns_pyro.families)")

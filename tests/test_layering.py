@@ -27,7 +27,8 @@ ALLOWED = {
     "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood"},
     "evaluate": {"baselines", *_BELOW_MODELS},
     "train": {"evaluate", "baselines", *_BELOW_MODELS},
-    "cli": {"train", "evaluate", "baselines", *_BELOW_MODELS},
+    "experiment": {"train", "evaluate", "baselines", *_BELOW_MODELS},
+    "cli": {"experiment", "train", "evaluate", "baselines", *_BELOW_MODELS},
 }
 
 

@@ -290,16 +290,20 @@ def config_from_dict(doc: dict[str, Any], source: str = "<dict>", base: RunConfi
     return cfg
 
 
-def load_config(path: str | Path) -> RunConfig:
-    """Read a TOML run config (see the module docstring); errors name the file."""
+def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
+    """Parse a TOML file; a missing file or bad TOML is an error naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
+        raise FileNotFoundError(f"{what} file {path} does not exist")
     try:
-        doc = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{path}: not valid TOML: {e}") from None
-    return config_from_dict(doc, str(path))
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read a TOML run config (see the module docstring); errors name the file."""
+    return config_from_dict(read_toml(path), str(path))
 
 
 def _paper(task: str) -> RunConfig:

@@ -1,0 +1,201 @@
+"""Experiment grids (SPEC §0 top layer, §7, §8): one frozen typed config read from one TOML file.
+
+A file looks like::
+
+    task = "plate"
+    methods = ["ltsgns", "mgn", "mgn-m", "mgn-mp"]
+    context_types = ["mesh", "pointcloud"]   # LTS-GNS context types (baselines use no context)
+    seeds = [0, 1, 2]
+    contexts = [1, 5, 10, 20, 30]
+    split = "test"
+
+    [data]          # simulated once into OUT/data (or an existing folder: dir = "...")
+    sizes = [60, 10, 20]
+    seed = 0
+
+    [ltsgns]        # a run config (ltsgns_pyro.train.config): preset and per-table overrides
+    preset = "plate-cpu"
+    [ltsgns.train]
+    epochs = 20
+
+    [baselines]     # baseline presets {method}-{task}-{size}; 0 keeps the preset's value
+    size = "cpu"
+    num_steps = 0
+
+Unknown keys are an error naming the key and the file; bad values an error naming the field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from ltsgns_pyro.train.config import RunConfig, config_from_dict, read_toml
+
+LTSGNS = "ltsgns"
+BASELINES = ("mgn", "mgn-m", "mgn-mp")
+ALL_METHODS = (LTSGNS, *BASELINES)
+CONTEXT_TYPES = ("mesh", "pointcloud")
+
+
+def _bad(where: str, need: str, got: Any) -> ValueError:
+    return ValueError(f"{where}: expected {need}, got {got!r}")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Where the grid's data comes from.
+
+    Attributes:
+        sizes: train, val, test trajectories simulated into ``OUT/data`` (when ``dir`` is empty).
+        seed: base seed of the simulation.
+        dir: an existing data folder to use instead (relative paths are relative to the TOML file).
+        workers: simulation worker processes.
+    """
+
+    sizes: tuple[int, int, int] = (60, 10, 20)
+    seed: int = 0
+    dir: str = ""
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if len(self.sizes) != 3 or min(self.sizes) < 1:
+            raise ValueError(f"DataSpec.sizes: need three integers >= 1 (train, val, test), got {self.sizes}")
+        if self.workers < 1:
+            raise ValueError(f"DataSpec.workers: need >= 1, got {self.workers}")
+
+
+@dataclass(frozen=True)
+class BaselineSpec:
+    """Baseline runs: preset ``{method}-{task}-{size}`` with the seed of the grid.
+
+    Attributes:
+        size: ``"paper"``, ``"cpu"`` or ``"tiny"``.
+        num_steps: optimiser steps (0 = the preset's).
+        max_wall_s: training wall-time budget in seconds (0 = the preset's).
+        batch_size: evaluation batch (test trajectories per rollout call).
+    """
+
+    size: str = "cpu"
+    num_steps: int = 0
+    max_wall_s: float = 0.0
+    batch_size: int = 8
+
+    def __post_init__(self) -> None:
+        if self.size not in ("paper", "cpu", "tiny"):
+            raise ValueError(f"BaselineSpec.size: need 'paper', 'cpu' or 'tiny', got {self.size!r}")
+        if self.num_steps < 0 or self.max_wall_s < 0 or self.batch_size < 1:
+            raise ValueError("BaselineSpec: need num_steps >= 0, max_wall_s >= 0, batch_size >= 1")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A grid of (method, seed, context type) runs (SPEC §7: mean ± std over seeds, C ∈ contexts).
+
+    Attributes:
+        task: ``"plate"`` or ``"tissue"``.
+        methods: subset of ``ltsgns``, ``mgn``, ``mgn-m``, ``mgn-mp``.
+        context_types: LTS-GNS context types (``mesh``, ``pointcloud``), used for training and evaluation.
+        seeds: training/evaluation seeds.
+        contexts: context sizes C evaluated.
+        split: evaluation split.
+        data, ltsgns, baselines: the sections above; ``ltsgns`` is a full :class:`RunConfig`.
+    """
+
+    task: str = "plate"
+    methods: tuple[str, ...] = ALL_METHODS
+    context_types: tuple[str, ...] = CONTEXT_TYPES
+    seeds: tuple[int, ...] = (0, 1, 2)
+    contexts: tuple[int, ...] = (1, 5, 10, 20, 30)
+    split: str = "test"
+    data: DataSpec = field(default_factory=DataSpec)
+    ltsgns: RunConfig = field(default_factory=RunConfig)
+    baselines: BaselineSpec = field(default_factory=BaselineSpec)
+
+    def __post_init__(self) -> None:
+        checks = {
+            "task in {'plate', 'tissue'}": self.task in ("plate", "tissue"),
+            f"methods non-empty, unique, from {ALL_METHODS}": bool(self.methods)
+            and len(set(self.methods)) == len(self.methods) and set(self.methods) <= set(ALL_METHODS),
+            f"context_types non-empty, from {CONTEXT_TYPES}": bool(self.context_types)
+            and set(self.context_types) <= set(CONTEXT_TYPES),
+            "seeds non-empty and unique": bool(self.seeds) and len(set(self.seeds)) == len(self.seeds),
+            "contexts non-empty, each >= 1": bool(self.contexts) and min(self.contexts) >= 1,
+            "split in {'train', 'val', 'test'}": self.split in ("train", "val", "test"),
+            "ltsgns.data.task == task": self.ltsgns.data.task == self.task,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"ExperimentConfig: invalid value, need {'; '.join(bad)}")
+
+
+def _strict(cls: type, values: dict[str, Any], where: str) -> dict[str, Any]:
+    """Check keys and value types of one table against a dataclass's fields."""
+    known = {f.name: f.type for f in fields(cls)}
+    out = {}
+    for k, v in values.items():
+        if k not in known:
+            raise ValueError(f"{where}: unknown key {k!r} (known: {sorted(known)})")
+        t = known[k] if isinstance(known[k], str) else str(known[k])
+        w = f"{cls.__name__}.{k} in {where}"
+        if t.startswith("tuple[int"):
+            if not isinstance(v, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+                raise _bad(w, "a list of integers", v)
+            v = tuple(v)
+        elif t.startswith("tuple[str"):
+            if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise _bad(w, "a list of strings", v)
+            v = tuple(v)
+        elif t == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+            raise _bad(w, "an integer", v)
+        elif t == "float":
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise _bad(w, "a number", v)
+            v = float(v)
+        elif t == "str" and not isinstance(v, str):
+            raise _bad(w, "a string", v)
+        out[k] = v
+    return out
+
+
+def experiment_from_dict(doc: dict[str, Any], source: str = "<dict>") -> ExperimentConfig:
+    """Build an :class:`ExperimentConfig` from a parsed TOML document; errors name key and ``source``."""
+    doc = dict(doc)
+    tables = {"data": DataSpec, "baselines": BaselineSpec}
+    kwargs: dict[str, Any] = {}
+    for name, cls in tables.items():
+        if name in doc:
+            values = doc.pop(name)
+            if not isinstance(values, dict):
+                raise ValueError(f"{source}: {name!r} must be a table")
+            try:
+                kwargs[name] = cls(**_strict(cls, values, f"{source} [{name}]"))
+            except ValueError as e:
+                raise ValueError(e if source in str(e) else f"{source}: {e}") from None
+    if "ltsgns" in doc:
+        values = doc.pop("ltsgns")
+        if not isinstance(values, dict):
+            raise ValueError(f"{source}: 'ltsgns' must be a table")
+        kwargs["ltsgns"] = config_from_dict(values, f"{source} [ltsgns]")
+    scalars = {f.name for f in fields(ExperimentConfig)} - set(tables) - {"ltsgns"}
+    for k in doc:
+        if k not in scalars:
+            raise ValueError(f"{source}: unknown key {k!r} (known: {sorted(scalars | set(tables) | {'ltsgns'})})")
+    kwargs.update(_strict(ExperimentConfig, doc, source))
+    try:
+        return ExperimentConfig(**kwargs)
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
+
+
+def load_experiment(path: str | Path) -> ExperimentConfig:
+    """Read an experiment TOML file; a relative ``[data] dir`` is resolved against the file's folder."""
+    path = Path(path)
+    doc = read_toml(path, "experiment")
+    cfg = experiment_from_dict(doc, str(path))
+    if cfg.data.dir and not Path(cfg.data.dir).is_absolute():
+        from dataclasses import replace
+
+        cfg = replace(cfg, data=replace(cfg.data, dir=str((path.parent / cfg.data.dir).resolve())))
+    return cfg
