@@ -29,7 +29,8 @@ ALLOWED = {
     "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
     "evaluate": {"baselines", *_BELOW_MODELS},
     "train": {"evaluate", "baselines", *_BELOW_MODELS},
-    "cli": {"train", "evaluate", "baselines", *_BELOW_MODELS},
+    "experiment": {"train", "evaluate", "baselines", *_BELOW_MODELS},
+    "cli": {"experiment", "train", "evaluate", "baselines", *_BELOW_MODELS},
 }
 
 

@@ -149,12 +149,12 @@ def baseline_config_from_dict(doc: dict[str, Any], source: str = "<dict>") -> Ba
         raise ValueError(f"{source}: {e}") from None
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
+def read_toml(path: str | Path, what: str = "config") -> dict[str, Any]:
     """A TOML file as a dict; a missing file or bad TOML is an error naming the file (also used by
-    :func:`ltsgns_pyro.train.load_config`)."""
+    :func:`ltsgns_pyro.train.load_config` and the experiment grids; ``what`` names the kind of file)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
+        raise FileNotFoundError(f"{what} file {path} does not exist")
     try:
         return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
