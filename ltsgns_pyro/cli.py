@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -107,6 +108,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     torch_threads(args.threads)
     if args.method != "ltsgns":
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            raise ValueError(f"--method {args.method}: baselines train in one process; run it without torchrun")
         from ltsgns_pyro.train.baseline_run import train_baseline_run
 
         b = train_baseline_run(_baseline_config(args), args.data, args.out, seed=args.seed, method=args.method,

@@ -70,3 +70,21 @@ def test_baseline_config_errors_name_key_and_file(data_dir, tmp_path, capsys):
                      "--out", str(tmp_path / "r")]) == 2
     assert "method" in capsys.readouterr().err
     assert preset("mgn-plate-tiny").to_toml().count("[mgn]") == 1
+
+
+def test_ltsgns_and_baseline_runs_do_not_share_a_folder(data_dir, tmp_path, capsys, monkeypatch):
+    cfg = tmp_path / "b.toml"
+    cfg.write_text('preset = "mgn-plate-tiny"\nnum_steps = 2\ncheckpoint_every = 2\nlog_every = 2\n')
+    run = tmp_path / "run"
+    base = ["--data", str(data_dir), "--out", str(run), "--quiet"]
+    assert cli.main(["train", "--method", "mgn", "--config", str(cfg), *base]) == 0
+    capsys.readouterr()
+    # LTS-GNS into a baseline's folder is refused before anything is written
+    assert cli.main(["train", "--preset", "plate-tiny", *base]) == 2
+    assert "holds a baseline run" in capsys.readouterr().err
+    assert load_baseline_config(run / "config.toml").method == "mgn"
+    # baselines train in one process: under torchrun (WORLD_SIZE > 1) they are refused
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    other = ["train", "--method", "mgn", "--config", str(cfg), "--data", str(data_dir), "--out", str(tmp_path / "r2")]
+    assert cli.main([*other, "--quiet"]) == 2
+    assert "without torchrun" in capsys.readouterr().err

@@ -111,8 +111,12 @@ def test_killed_grid_resumes_to_the_same_results(data_dir, tmp_path, monkeypatch
     assert _deterministic(read_results(got)) == _deterministic(ref_rows)
     assert (out / "summary.md").exists() and (out / "figures" / "rollout_mse_vs_C.png").stat().st_size > 1000
     # a finished grid run again changes nothing
+    before = read_results(got)
     run_experiment(cfg, out, log=lambda s: None, summarize=False)
-    assert read_results(got) == read_results(out / "results.csv")
+    assert read_results(got) == before
+    # another config into the same folder is refused, naming the field
+    with pytest.raises(ValueError, match="field 'seeds' differs"):
+        run_experiment(replace(cfg, seeds=(0, 1, 2)), out, log=lambda s: None, summarize=False)
 
 
 def _rows(values):

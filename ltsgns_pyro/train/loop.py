@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from ltsgns_pyro.baselines.train import CHECKPOINT_NAME as BASELINE_CHECKPOINT
 from ltsgns_pyro.evaluate import LTSGNSPredictor, evaluate
 from ltsgns_pyro.tasks import BatchSpec
 from ltsgns_pyro.train.checkpoint import check_compatible, load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -187,6 +188,8 @@ def _train(
     last_path, best_path = out / "last.pt", out / "best.pt"
     if last_path.exists() and not resume:
         raise ValueError(f"{out} already holds a run (last.pt); pass --resume to continue it or choose another --out")
+    if (out / BASELINE_CHECKPOINT).exists():
+        raise ValueError(f"{out} holds a baseline run ({BASELINE_CHECKPOINT}); choose another --out for LTS-GNS")
     if ctx.is_main:
         out.mkdir(parents=True, exist_ok=True)
     tasks = load_tasks(data_dir, cfg, "train", max_trajectories=cfg.data.max_train_trajectories)
