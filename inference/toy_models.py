@@ -141,6 +141,28 @@ def make_linear_gaussian(
     return ToyProblem(linear_gaussian_model, args, mean, cov, _gaussian_sampler(mean, cov), log_ev)
 
 
+def _linear_gaussian_rest(
+    g: torch.Generator, B: int, d: int, sigma_lin: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The linear-Gaussian coordinates of the non-Gaussian problems: ``A [B, d, d]``, data ``y [B, d]`` and the
+    exact posterior mean/covariance of those ``d`` coordinates (draws from ``g`` in a fixed order)."""
+    A = torch.randn(B, d, d, dtype=torch.float64, generator=g) / math.sqrt(d)
+    z_true = torch.randn(B, d, dtype=torch.float64, generator=g)
+    y = (A @ z_true.unsqueeze(-1)).squeeze(-1) + sigma_lin * torch.randn(B, d, dtype=torch.float64, generator=g)
+    mean, cov, _ = _gaussian_posterior(A, y, sigma_lin, torch.ones(B, dtype=torch.bool))
+    return A, y, mean, cov
+
+
+def _grid_draws(grid: Tensor, cdf: Tensor, n: int, gen: torch.Generator) -> Tensor:
+    """``n`` draws per task ``[B, n]`` from a density tabulated on a uniform ``grid`` (its ``cdf [B, G]``):
+    inverse CDF, then uniform jitter within the cell."""
+    B = cdf.shape[0]
+    u = torch.rand(B, n, dtype=torch.float64, generator=gen)
+    idx = torch.searchsorted(cdf, u).clamp(max=grid.shape[0] - 1)
+    jitter = (torch.rand(B, n, dtype=torch.float64, generator=gen) - 0.5) * (grid[1] - grid[0])
+    return grid[idx] + jitter
+
+
 def make_bimodal(
     num_tasks: int = 16,
     dim: int = 8,
@@ -153,12 +175,9 @@ def make_bimodal(
 ) -> ToyProblem:
     """Bimodal problem: ``z_1`` has two symmetric modes near ±sqrt(y_sq); the rest is linear-Gaussian."""
     g = torch.Generator().manual_seed(seed)
-    B, d1 = num_tasks, dim - 1
-    A = torch.randn(B, d1, d1, dtype=torch.float64, generator=g) / math.sqrt(d1)
-    z_true = torch.randn(B, d1, dtype=torch.float64, generator=g)
-    y_lin = (A @ z_true.unsqueeze(-1)).squeeze(-1) + sigma_lin * torch.randn(B, d1, dtype=torch.float64, generator=g)
+    B = num_tasks
+    A, y_lin, mean_r, cov_r = _linear_gaussian_rest(g, B, dim - 1, sigma_lin)
     y1 = torch.full((B,), float(y_sq), dtype=torch.float64)
-    mean_r, cov_r, _ = _gaussian_posterior(A, y_lin, sigma_lin, torch.ones(B, dtype=torch.bool))
     grid = torch.linspace(-6, 6, grid_size, dtype=torch.float64)
     logp1 = -0.5 * grid**2 - 0.5 * ((y1[:, None] - grid**2) / sigma_sq) ** 2  # [B, G]
     p1 = torch.softmax(logp1, dim=-1)
@@ -172,10 +191,7 @@ def make_bimodal(
 
     def sampler(n: int, seed: int) -> Tensor:
         gen = torch.Generator().manual_seed(seed)
-        u = torch.rand(B, n, dtype=torch.float64, generator=gen)
-        idx = torch.searchsorted(cdf, u).clamp(max=grid_size - 1)
-        jitter = (torch.rand(B, n, dtype=torch.float64, generator=gen) - 0.5) * (grid[1] - grid[0])
-        z1 = (grid[idx] + jitter).T.unsqueeze(-1)  # [n, B, 1]
+        z1 = _grid_draws(grid, cdf, n, gen).T.unsqueeze(-1)  # [n, B, 1]
         return torch.cat([z1, rest(n, seed + 1)], dim=-1)
 
     args = (y1.to(dtype), A.to(dtype), y_lin.to(dtype), sigma_sq, sigma_lin)
@@ -196,12 +212,9 @@ def make_banana(
     if dim < 3:
         raise ValueError(f"make_banana needs dim >= 3, got {dim}")
     g = torch.Generator().manual_seed(seed)
-    B, d2 = num_tasks, dim - 2
-    A = torch.randn(B, d2, d2, dtype=torch.float64, generator=g) / math.sqrt(d2)
-    z_true = torch.randn(B, d2, dtype=torch.float64, generator=g)
-    y_lin = (A @ z_true.unsqueeze(-1)).squeeze(-1) + sigma_lin * torch.randn(B, d2, dtype=torch.float64, generator=g)
+    B = num_tasks
+    A, y_lin, mean_r, cov_r = _linear_gaussian_rest(g, B, dim - 2, sigma_lin)
     y_b = -1.0 + 1.3 * torch.rand(B, dtype=torch.float64, generator=g)
-    mean_r, cov_r, _ = _gaussian_posterior(A, y_lin, sigma_lin, torch.ones(B, dtype=torch.bool))
     grid = torch.linspace(-6, 6, grid_size, dtype=torch.float64)
     s2 = sigma_b**2
     logp1 = -0.5 * grid**2 - 0.5 * (y_b[:, None] - beta * grid**2) ** 2 / (1 + s2)  # [B, G]
@@ -221,10 +234,7 @@ def make_banana(
 
     def sampler(n: int, seed: int) -> Tensor:
         gen = torch.Generator().manual_seed(seed)
-        u = torch.rand(B, n, dtype=torch.float64, generator=gen)
-        idx = torch.searchsorted(cdf, u).clamp(max=grid_size - 1)
-        jitter = (torch.rand(B, n, dtype=torch.float64, generator=gen) - 0.5) * (grid[1] - grid[0])
-        z1 = grid[idx] + jitter  # [B, n]
+        z1 = _grid_draws(grid, cdf, n, gen)  # [B, n]
         z2 = (y_b[:, None] - beta * z1**2) / (1 + s2) + math.sqrt(var2) * torch.randn(
             B, n, dtype=torch.float64, generator=gen)
         return torch.cat([torch.stack([z1, z2], -1).transpose(0, 1), rest(n, seed + 1)], dim=-1)
