@@ -251,7 +251,11 @@ def test_presets_are_valid_and_round_trip():
     mp = preset("mgn-mp-tissue-paper").mp
     assert (mp.latent, mp.num_blocks, mp.repeats, mp.decoder_hidden) == (128, 5, 2, 256)
     assert preset("mgn-mp-plate-paper").mp.decoder_hidden == 128
-    assert preset("mgn-plate-cpu").max_wall_s == preset("mgn-mp-plate-cpu").max_wall_s == 1800.0
+    from ltsgns_pyro.train.config import preset as ltsgns_preset
+
+    for task, budget in (("plate", 1800.0), ("tissue", 3600.0)):  # one budget for every *-cpu method (issue 11)
+        assert ltsgns_preset(f"{task}-cpu").train.max_wall_s == budget
+        assert all(preset(f"{m}-{task}-cpu").max_wall_s == budget for m in ("mgn", "mgn-m", "mgn-mp"))
 
 
 def test_config_errors_name_the_field():

@@ -76,12 +76,18 @@ def test_max_wall_s_stops_training_and_a_resume_may_extend_it(tmp_path, monkeypa
     import ltsgns_pyro.baselines.train as train_mod
 
     class Clock:  # every perf_counter call advances 1 s: each optimiser step costs exactly 1 s of wall time
-        now = 0.0
+        now = 0.0  # and 0.75 s of CPU time
+        cpu = 0.0
 
         @classmethod
         def perf_counter(cls):
             cls.now += 1.0
             return cls.now
+
+        @classmethod
+        def process_time(cls):
+            cls.cpu += 0.75
+            return cls.cpu
 
     monkeypatch.setattr(train_mod, "time", Clock)
     cfg = replace(preset("mgn-plate-tiny"), num_steps=50, max_wall_s=3.5, checkpoint_every=100)
@@ -90,3 +96,5 @@ def test_max_wall_s_stops_training_and_a_resume_may_extend_it(tmp_path, monkeypa
     assert load_baseline(tmp_path).step == 4  # the final checkpoint is written on the wall-time stop
     more = train_baseline(replace(cfg, max_wall_s=6.0), TRAIN, out_dir=tmp_path)
     assert more.step == 6
+    cpu = train_baseline(replace(cfg, budget_clock="cpu"), TRAIN, out_dir=tmp_path / "cpu")
+    assert cpu.step == 5 and cpu.cpu_s == pytest.approx(3.75)  # the CPU clock: 0.75 s per step, 5 steps to 3.5 s

@@ -44,6 +44,34 @@ def test_every_file_in_experiments_parses():
         assert cfg.ltsgns.data.task == cfg.task
 
 
+def test_one_training_budget_reaches_every_method(data_dir, tmp_path, monkeypatch):
+    import ltsgns_pyro.baselines as baselines_mod
+    import ltsgns_pyro.train as train_mod
+    from ltsgns_pyro.experiment.methods import Cell, run_method
+
+    cfg = load_experiment(ROOT / "experiments" / "plate_cpu.toml")
+    assert (cfg.train_wall_s, cfg.budget_clock) == (240.0, "cpu")
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_ltsgns(rc, *a, **k):
+        seen["ltsgns"] = (rc.train.max_wall_s, rc.train.budget_clock)
+        raise Stop
+
+    def fake_baseline(bc, *a, **k):
+        seen[bc.method] = (bc.max_wall_s, bc.budget_clock)
+        raise Stop
+
+    monkeypatch.setattr(train_mod, "train", fake_ltsgns)
+    monkeypatch.setattr(baselines_mod, "train_baseline", fake_baseline)
+    for m in ("ltsgns", "mgn", "mgn-m", "mgn-mp"):
+        with pytest.raises(Stop):
+            run_method(cfg, Cell(m, 0, "mesh" if m == "ltsgns" else "none"), data_dir, tmp_path / m)
+    assert seen == {m: (240.0, "cpu") for m in ("ltsgns", "mgn", "mgn-m", "mgn-mp")}
+
+
 def test_unknown_keys_and_bad_values_name_key_and_file(tmp_path):
     cases = {
         'task = "plate"\nmetods = ["mgn"]\n': "'metods'",
@@ -52,6 +80,8 @@ def test_unknown_keys_and_bad_values_name_key_and_file(tmp_path):
         '[baselines]\nsize = "huge"\n': "BaselineSpec.size",
         'methods = ["mgn", "gns"]\n': "methods",
         'seeds = [0, "1"]\n': "ExperimentConfig.seeds",
+        'train_wall_s = 10\n[baselines]\nmax_wall_s = 5\n': "not both",
+        'train_wall_s = 10\nbudget_clock = "gpu"\n': "budget_clock",
         'task = "tissue"\n[ltsgns]\npreset = "plate-tiny"\n': "ltsgns.data.task == task",
     }
     for text, needle in cases.items():
@@ -66,9 +96,9 @@ def test_killed_grid_resumes_to_the_same_results(data_dir, tmp_path, monkeypatch
     cfg = _cfg(data_dir)
     ref = run_experiment(cfg, tmp_path / "ref", log=lambda s: None, summarize=False)
     ref_rows = read_results(ref)
-    # 2 seeds × (ltsgns mesh + mgn); per ltsgns run: train_s, ltsgns × 2 C × 4 metrics, nothing-moves × 2 C × 3
-    # metrics (its coverage is undefined); per mgn run: train_s, rollout, last step
-    assert len(ref_rows) == 2 * (1 + 8 + 6) + 2 * 3
+    # 2 seeds × (ltsgns mesh + mgn); per run: train_s, train_cpu_s, train_steps; per ltsgns run: ltsgns × 2 C × 4
+    # metrics, nothing-moves × 2 C × 3 metrics (its coverage is undefined); per mgn run: rollout, last step
+    assert len(ref_rows) == 2 * (3 + 8 + 6) + 2 * 5
     runs = {r["run"] for r in ref_rows}
     assert runs == {"ltsgns_mesh_s0", "mgn_none_s0", "ltsgns_mesh_s1", "mgn_none_s1"}
     assert len({(r["run"], r["method"], r["C"], r["metric"]) for r in ref_rows}) == len(ref_rows)  # no duplicates

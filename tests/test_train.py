@@ -120,6 +120,57 @@ def test_checkpoint_from_other_config_or_data_is_refused(data_dir, tmp_path):
         train(cfg, data_dir, out, resume=True, seed=5, progress=False)
 
 
+def _fake_clock(monkeypatch, seconds=1.0):
+    """Every θ step reports ``seconds`` of step time (a deterministic clock for the wall-time budget)."""
+    import ltsgns_pyro.train.loop as loop_mod
+
+    real = loop_mod.theta_step
+
+    def step(*a, **k):
+        return replace(real(*a, **k), step_s=seconds)
+
+    monkeypatch.setattr(loop_mod, "theta_step", step)
+    return loop_mod, step
+
+
+def test_wall_time_budget_stops_validates_and_resumes_to_the_same_run(data_dir, tmp_path, monkeypatch):
+    loop_mod, step = _fake_clock(monkeypatch)
+    cfg = replace(MICRO, train=replace(MICRO.train, max_wall_s=4.5, validate_every=0))  # 9 steps planned
+    ref = train(cfg, data_dir, tmp_path / "ref", progress=False, log=lambda s: None)
+    assert ref.budget_stop and ref.steps == 5 and ref.train_s == 5.0 and ref.epochs == 1  # mid-epoch 1 (3 per epoch)
+    ck = load_checkpoint(tmp_path / "ref" / "last.pt")
+    assert (ck["step"], ck["epoch"], ck["step_in_epoch"], ck["train_s"], ck["val_step"]) == (5, 1, 2, 5.0, 5)
+    val_rows = (tmp_path / "ref" / "validation.csv").read_text().splitlines()
+    assert len(val_rows) == 2 and val_rows[1].split(",")[1] == "5"  # validated once, at the budget's last step
+    assert (tmp_path / "ref" / "best.pt").exists() and ref.best_val == ref.last_val < float("inf")
+    again = train(cfg, data_dir, tmp_path / "ref", resume=True, progress=False, log=lambda s: None)
+    assert again.steps == 5 and again.budget_stop  # a finished budget run resumed does nothing more
+    assert (tmp_path / "ref" / "validation.csv").read_text().splitlines() == val_rows
+    _same(ck, load_checkpoint(tmp_path / "ref" / "last.pt"))
+
+    calls = {"n": 0}
+
+    def dying(*a, **k):  # killed inside step 4 (steps 1..3 checkpointed)
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return step(*a, **k)
+
+    monkeypatch.setattr(loop_mod, "theta_step", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, data_dir, tmp_path / "killed", progress=False, log=lambda s: None)
+    monkeypatch.setattr(loop_mod, "theta_step", step)
+    res = train(cfg, data_dir, tmp_path / "killed", resume=True, progress=False, log=lambda s: None)
+    assert res.steps == 5 and res.train_s == 5.0
+    _same(ck, load_checkpoint(tmp_path / "killed" / "last.pt"))
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_wall_time_budget_bad_values_name_the_field(bad):
+    with pytest.raises(ValueError, match="max_wall_s"):
+        TrainConfig(max_wall_s=bad)
+
+
 def test_divergence_stops_naming_the_step_and_keeps_the_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
     from ltsgns_pyro.model import LTSGNS
 

@@ -49,6 +49,9 @@ class BaselineConfig:
         batch_size: one-step pairs (MGN) or whole-future tasks (MGN(MP)) per step.
         num_anchors: MGN(MP) anchors ``0 .. num_anchors−1`` per trajectory (30, as LTS-GNS's tasks).
         max_wall_s: stop once this much training time has accumulated (over resumes), or None.
+        budget_clock: what ``max_wall_s`` counts: ``"wall"`` (elapsed time) or ``"cpu"`` (the process's CPU time:
+            for single-threaded runs on a shared machine, the time the run would take on a core of its own,
+            so that runs that shared the machine with other work still get equal budgets).
         seed: seeds the initial parameters and every draw (pairs, anchors, noise) per step.
         checkpoint_every: steps between checkpoints (and one at the end).
         log_every: steps between history rows.
@@ -63,6 +66,7 @@ class BaselineConfig:
     batch_size: int = 32
     num_anchors: int = 30
     max_wall_s: float | None = None
+    budget_clock: str = "wall"
     seed: int = 0
     checkpoint_every: int = 1000
     log_every: int = 50
@@ -81,6 +85,8 @@ class BaselineConfig:
         for name in ("num_steps", "batch_size", "num_anchors", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"BaselineConfig.{name}: must be at least 1, got {getattr(self, name)}")
+        if self.budget_clock not in ("wall", "cpu"):
+            raise ValueError(f"BaselineConfig.budget_clock: expected 'wall' or 'cpu', got {self.budget_clock!r}")
         if self.max_wall_s is not None and self.max_wall_s <= 0:
             raise ValueError(f"BaselineConfig.max_wall_s: must be positive or None, got {self.max_wall_s}")
 

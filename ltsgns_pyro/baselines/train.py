@@ -69,6 +69,7 @@ class TrainResult:
     topology: Topology
     step: int = 0
     wall_s: float = 0.0
+    cpu_s: float = 0.0
     history: list[dict[str, float]] = field(default_factory=list)
 
 
@@ -122,6 +123,7 @@ def save_checkpoint(path: Path, result: TrainResult, optimizer: torch.optim.Opti
         "optimizer": optimizer.state_dict(),
         "step": result.step,
         "wall_s": result.wall_s,
+        "cpu_s": result.cpu_s,
         "history": result.history,
     }
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -223,6 +225,7 @@ def train_baseline(
         result.model.load_state_dict(blob["model"])
         optimizer.load_state_dict(blob["optimizer"])
         result.step, result.wall_s, result.history = int(blob["step"]), float(blob["wall_s"]), list(blob["history"])
+        result.cpu_s = float(blob.get("cpu_s", 0.0))
     step_loss = _StepLoss(config, trajectories, device)
     result.model.train()
     bar = None
@@ -231,8 +234,11 @@ def train_baseline(
 
         bar = tqdm(total=config.num_steps, initial=result.step, desc=f"{config.method} {config.task}")
     window: list[float] = []
-    while result.step < config.num_steps and (config.max_wall_s is None or result.wall_s < config.max_wall_s):
-        t0 = time.perf_counter()
+    def spent() -> float:
+        return result.cpu_s if config.budget_clock == "cpu" else result.wall_s
+
+    while result.step < config.num_steps and (config.max_wall_s is None or spent() < config.max_wall_s):
+        t0, c0 = time.perf_counter(), time.process_time()
         loss = step_loss(result.model, result.step)
         if not torch.isfinite(loss):
             raise FloatingPointError(
@@ -243,6 +249,7 @@ def train_baseline(
         optimizer.step()
         result.step += 1
         result.wall_s += time.perf_counter() - t0
+        result.cpu_s += time.process_time() - c0
         window.append(float(loss.detach()))
         if result.step % config.log_every == 0 or result.step == config.num_steps:
             result.history.append({"step": result.step, "loss": float(np.mean(window)), "wall_s": result.wall_s})

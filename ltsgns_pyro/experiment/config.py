@@ -102,6 +102,12 @@ class ExperimentConfig:
         contexts: context sizes C evaluated.
         split: evaluation split.
         data, ltsgns, baselines: the sections above; ``ltsgns`` is a full :class:`RunConfig`.
+        train_wall_s: one training budget for every method, in seconds of optimiser-step time (LTS-GNS
+            ``train.max_wall_s``, the baselines' ``max_wall_s``), so that the comparison is at equal cost;
+            0 = each method's own config. It replaces LTS-GNS's ``train.max_wall_s``; not with
+            ``baselines.max_wall_s``.
+        budget_clock: what ``train_wall_s`` counts, ``"wall"`` or ``"cpu"`` (process CPU time; see
+            :class:`ltsgns_pyro.train.config.TrainConfig`).
     """
 
     task: str = "plate"
@@ -113,6 +119,8 @@ class ExperimentConfig:
     data: DataSpec = field(default_factory=DataSpec)
     ltsgns: RunConfig = field(default_factory=RunConfig)
     baselines: BaselineSpec = field(default_factory=BaselineSpec)
+    train_wall_s: float = 0.0
+    budget_clock: str = "wall"
 
     def __post_init__(self) -> None:
         checks = {
@@ -125,6 +133,9 @@ class ExperimentConfig:
             "contexts non-empty, each >= 1": bool(self.contexts) and min(self.contexts) >= 1,
             "split in {'train', 'val', 'test'}": self.split in ("train", "val", "test"),
             "ltsgns.data.task == task": self.ltsgns.data.task == self.task,
+            "budget_clock in {'wall', 'cpu'}": self.budget_clock in ("wall", "cpu"),
+            "train_wall_s >= 0 and finite": 0 <= self.train_wall_s < float("inf"),
+            "train_wall_s or baselines.max_wall_s, not both": not (self.train_wall_s and self.baselines.max_wall_s),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

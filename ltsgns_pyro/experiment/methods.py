@@ -46,12 +46,15 @@ def run_ltsgns(cfg: ExperimentConfig, cell: Cell, data_dir: Path, run_dir: Path,
     rc = cfg.ltsgns
     rc = replace(rc, data=replace(rc.data, context=cell.context_type),
                  eval=replace(rc.eval, contexts=tuple(cfg.contexts)))
+    if cfg.train_wall_s:
+        rc = replace(rc, train=replace(rc.train, max_wall_s=cfg.train_wall_s, budget_clock=cfg.budget_clock))
     tr = train(rc, data_dir, run_dir, seed=cell.seed, resume=True, progress=progress, log=lambda s: None)
     if tr.diverged:
         raise RuntimeError(f"{cell.key}: {tr.diverged}")
     res = evaluate_run(run_dir, data_dir, split=cfg.split, context_type=cell.context_type,
                        out_dir=run_dir / f"eval_{cfg.split}", progress=progress, seed=cell.seed)
-    rows = [_row(cell, LTSGNS, 0, "train_s", tr.wall_s)]
+    rows = [_row(cell, LTSGNS, 0, "train_s", tr.train_s), _row(cell, LTSGNS, 0, "train_cpu_s", tr.cpu_s),
+            _row(cell, LTSGNS, 0, "train_steps", tr.steps)]
     for r in res.rows:
         m = r["method"]
         for metric in ("rollout_mse", "last_step_mse", "coverage90", "inference_s_per_task"):
@@ -71,6 +74,8 @@ def run_baseline(cfg: ExperimentConfig, cell: Cell, data_dir: Path, run_dir: Pat
         bc = replace(bc, num_steps=b.num_steps)
     if b.max_wall_s:
         bc = replace(bc, max_wall_s=b.max_wall_s)
+    if cfg.train_wall_s:
+        bc = replace(bc, max_wall_s=cfg.train_wall_s, budget_clock=cfg.budget_clock)
     train_file = TrajectoryFile(data_dir / f"{cfg.task}_train.h5")
     n_train = cfg.ltsgns.data.max_train_trajectories or len(train_file)
     trained = train_baseline(bc, [train_file[i] for i in range(min(n_train, len(train_file)))], run_dir,
@@ -87,6 +92,8 @@ def run_baseline(cfg: ExperimentConfig, cell: Cell, data_dir: Path, run_dir: Pat
         last.append(m["last_mse"])
     return [
         _row(cell, cell.method, 0, "train_s", trained.wall_s),
+        _row(cell, cell.method, 0, "train_cpu_s", trained.cpu_s),
+        _row(cell, cell.method, 0, "train_steps", trained.step),
         _row(cell, cell.method, 0, "rollout_mse", torch.cat(roll).mean()),
         _row(cell, cell.method, 0, "last_step_mse", torch.cat(last).mean()),
     ]

@@ -165,9 +165,11 @@ def write_summary(results: str | os.PathLike, out_dir: str | os.PathLike, task: 
         lines.append(f"| {claim} | {v} | {r} | {p} |")
     train = [(k, s) for k, s in stats.items() if k[3] == "train_s"]
     if train:
-        lines += ["", "## Training wall time per run (s)", ""]
-        for (m, t, _, _), s in sorted(train):
-            lines.append(f"* {m} {t}: {s[0]:.1f} ± {s[1]:.1f} (n={s[2]})")
+        lines += ["", "## Training per run: optimiser-step time (s) and steps", ""]
+        for (m, t, c, _), s in sorted(train):
+            n = stats.get((m, t, c, "train_steps"))
+            steps = f", {n[0]:.0f} ± {n[1]:.0f} steps" if n else ""
+            lines.append(f"* {m} {t}: {s[0]:.1f} ± {s[1]:.1f} s{steps} (n={s[2]})")
     lines += ["", "Figures:", ""] + [f"* [{p.name}](figures/{p.name})" for p in figs]
     path = out / "summary.md"
     write_text_atomic(path, "\n".join(lines) + "\n")

@@ -69,12 +69,20 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+RUN_LENGTH = ("train.epochs", "train.max_wall_s")
+
+
 def check_compatible(
     ck: dict[str, Any], config: dict[str, Any], data: dict[str, str], seed: int, path: str | os.PathLike
 ) -> None:
-    """Raise ``ValueError`` naming the first differing config field, data split or seed."""
+    """Raise ``ValueError`` naming the first differing config field, data split or seed.
+
+    The run's length (:data:`RUN_LENGTH`: ``train.epochs``, ``train.max_wall_s``) may change, so a finished run
+    can be extended; no draw depends on it (they are keyed by seed, epoch, task and step)."""
     a, b = _flatten(ck["config"]), _flatten(config)
     for k in sorted(set(a) | set(b)):
+        if k in RUN_LENGTH:
+            continue
         if a.get(k, "<missing>") != b.get(k, "<missing>"):
             raise ValueError(
                 f"checkpoint {path} was made with another config: {k} is {a.get(k, '<missing>')!r} there, "

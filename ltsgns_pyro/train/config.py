@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,12 @@ class TrainConfig:
         val_context: C of the validation tasks (issue: 5).
         val_iters: SEMTRUX iterations of the fresh test-time inference in validation.
         checkpoint_every_steps: also write the checkpoint every n θ steps inside an epoch (0 = epoch ends only).
+        max_wall_s: training budget in seconds of θ steps (SEMTRUX updates, batch assembly and the θ update,
+            summed over resumes; validation and checkpoints not counted, as for the baselines' ``max_wall_s``):
+            training stops after the first step that exhausts it, validates and writes the checkpoints; 0 = none.
+        budget_clock: what ``max_wall_s`` counts: ``"wall"`` (elapsed time) or ``"cpu"`` (the process's CPU time:
+            for single-threaded runs on a shared machine, the time the run would take on a core of its own,
+            so that runs that shared the machine with other work still get equal budgets).
     """
 
     epochs: int = 1000
@@ -121,6 +128,8 @@ class TrainConfig:
     val_context: int = 5
     val_iters: int = 100
     checkpoint_every_steps: int = 0
+    max_wall_s: float = 0.0
+    budget_clock: str = "wall"
 
     def __post_init__(self) -> None:
         _check(
@@ -143,6 +152,8 @@ class TrainConfig:
                 "val_context >= 1": self.val_context >= 1,
                 "val_iters >= 1": self.val_iters >= 1,
                 "checkpoint_every_steps >= 0": self.checkpoint_every_steps >= 0,
+                "max_wall_s >= 0 and finite": 0 <= self.max_wall_s < math.inf,
+                "budget_clock in {'wall', 'cpu'}": self.budget_clock in ("wall", "cpu"),
             },
         )
 
@@ -306,7 +317,9 @@ def _paper(task: str) -> RunConfig:
 def _cpu(task: str) -> RunConfig:
     """Sized for a 2-core laptop: a smaller MPN, few anchors per trajectory (so that every training task's
     posterior is updated often), 3 adaptive SEMTRUX iterations per θ step instead of 1 fixed-ε one; the decoder's
-    initial weight/goal outputs × 0.01 (untrained predictions near the anchor state, not ~200× "nothing moves")."""
+    initial weight/goal outputs × 0.01 (untrained predictions near the anchor state, not ~200× "nothing moves").
+    Its length is the wall-time budget every ``*-cpu`` method gets (issue 11: 30 min plate, 60 min tissue of θ-step
+    time; ``epochs`` is only an upper bound)."""
     plate = task == "plate"
     return RunConfig(
         model=ModelConfig(
@@ -317,8 +330,9 @@ def _cpu(task: str) -> RunConfig:
             max_val_trajectories=10,
         ),
         train=TrainConfig(
-            epochs=20, batches_per_epoch=60, lr=1e-3, samples_per_component=10,
+            epochs=1000, batches_per_epoch=60, lr=1e-3, samples_per_component=10,
             semtrux_variant="SEMTRUX", semtrux_iters=3, kl_bound=0.05, validate_every=5, val_iters=50,
+            max_wall_s=1800.0 if plate else 3600.0,
         ),
         eval=EvalConfig(iters=100, samples_per_component=20),
     )

@@ -14,6 +14,11 @@ Determinism: every draw is keyed by (seed, epoch) (batches, context sets), (seed
 (SEMTRUX samples) or (seed, step) (θ-step z samples), so a run killed at any point and resumed from its last
 checkpoint repeats exactly the same computation and ends bit-identical to an uninterrupted run (same torch
 thread count; CPU kernels are deterministic).
+
+Wall-time budget (``train.max_wall_s``, the equal-budget comparison of issue 11): the θ-step time is summed
+into the checkpoint, and training stops after the step that exhausts it (then validates once and checkpoints).
+Where a budget ends a run depends on the machine's speed, so only the steps are reproducible, not their
+number; a finished budget run resumed does nothing more.
 """
 
 from __future__ import annotations
@@ -54,7 +59,8 @@ VALIDATION = ("epoch", "step", "val_rollout_mse", "val_s", "wall_s")
 
 @dataclass
 class TrainResult:
-    """Outcome of :func:`train`: steps done, last/best validation MSE, wall time, divergence message."""
+    """Outcome of :func:`train`: steps done, last/best validation MSE, wall time (all of it, and the θ-step time
+    that ``max_wall_s`` budgets), divergence message, and whether the budget ended the run."""
 
     out_dir: Path
     epochs: int
@@ -63,6 +69,9 @@ class TrainResult:
     last_val: float
     wall_s: float
     diverged: str | None = None
+    train_s: float = 0.0
+    budget_stop: bool = False
+    cpu_s: float = 0.0
 
 
 def epoch_specs(tasks: TaskSet, cfg: RunConfig, epoch: int, seed: int) -> Iterator[BatchSpec]:
@@ -201,7 +210,8 @@ def _train(
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.train.lr)
     epoch = step = step_in_epoch = 0
     best_val = last_val = math.inf
-    wall0 = 0.0
+    wall0 = train_s = cpu_s = 0.0
+    val_step = -1  # the step the last validation was made at
     ck = None
     if resume and last_path.exists():
         ck = load_checkpoint(last_path)
@@ -212,6 +222,7 @@ def _train(
         set_rng_state(ck["rng"])
         epoch, step, step_in_epoch = ck["epoch"], ck["step"], ck["step_in_epoch"]
         best_val, last_val, wall0 = ck["best_val"], ck["last_val"], ck["wall_s"]
+        train_s, cpu_s, val_step = ck.get("train_s", 0.0), ck.get("cpu_s", 0.0), ck.get("val_step", -1)
         log(f"resuming {out} at epoch {epoch}, step {step}")
     if ctx.is_main:
         tmp = out / "config.toml.tmp"
@@ -236,16 +247,36 @@ def _train(
                 "model": model.state_dict(), "optimizer": optimizer.state_dict(), "guide": guide.state_dict(),
                 "rng": rng_state(), "epoch": epoch_, "step": step, "step_in_epoch": in_epoch,
                 "config": cfg.to_dict(), "data": fingerprint, "seed": seed, "best_val": best_val,
-                "last_val": last_val, "wall_s": wall0 + time.perf_counter() - start,
+                "last_val": last_val, "wall_s": wall0 + time.perf_counter() - start, "train_s": train_s,
+                "cpu_s": cpu_s, "val_step": val_step,
             },
         )
 
+    def run_validation() -> None:
+        nonlocal last_val, best_val, val_step
+        v0 = time.perf_counter()
+        last_val = broadcast_float(ctx, validate(model, val, cfg, seed) if ctx.is_main else math.nan)
+        val_step = step
+        vlog.write(epoch=epoch, step=step, val_rollout_mse=last_val, val_s=time.perf_counter() - v0,
+                   wall_s=wall0 + time.perf_counter() - start)
+        if not math.isfinite(last_val):
+            log(f"validation MSE at epoch {epoch} is {last_val}")
+        elif last_val < best_val:
+            best_val = last_val
+            checkpoint(best_path, epoch, step_in_epoch)
+
+    def budget_spent() -> bool:
+        return bool(t.max_wall_s) and (cpu_s if t.budget_clock == "cpu" else train_s) >= t.max_wall_s
+
     diverged = None
     try:
-        while epoch < t.epochs:
+        while epoch < t.epochs and not budget_spent():
             for i, spec in enumerate(epoch_specs(tasks, cfg, epoch, seed)):
                 if i < step_in_epoch:
                     continue  # done before the checkpoint we resumed from
+                if budget_spent():
+                    break
+                c0 = time.process_time()
                 try:
                     if ctx.active:
                         s = distributed_theta_step(model, guide, optimizer, spec, tasks, t, seed, step, device)
@@ -255,8 +286,12 @@ def _train(
                     diverged = f"training diverged at epoch {epoch}: {e}; kept the last good checkpoint {last_path}"
                     log(diverged)
                     return TrainResult(out, epoch, step, best_val, last_val, wall0 + time.perf_counter() - start,
-                                       diverged)
+                                       diverged, train_s=train_s)
                 step += 1
+                train_s += s.step_s
+                cpu_s += time.process_time() - c0
+                if t.max_wall_s and ctx.active:  # every rank stops at the same step: rank 0's clock decides
+                    train_s, cpu_s = broadcast_float(ctx, train_s), broadcast_float(ctx, cpu_s)
                 wall = wall0 + time.perf_counter() - start
                 metrics.write(epoch=epoch, step=step, context_size=s.context_size, batch_size=s.batch_size,
                               loss=s.loss, elbo=s.elbo, accept=s.accept, grad_norm=s.grad_norm,
@@ -264,25 +299,26 @@ def _train(
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{s.loss:.4g}", val=f"{last_val:.3g}")
                 if t.checkpoint_every_steps and step % t.checkpoint_every_steps == 0:
-                    checkpoint(last_path, epoch, i + 1)
-            step_in_epoch = 0
-            epoch += 1
-            if (t.validate_every and epoch % t.validate_every == 0) or epoch == t.epochs:
-                v0 = time.perf_counter()
-                last_val = broadcast_float(ctx, validate(model, val, cfg, seed) if ctx.is_main else math.nan)
-                vlog.write(epoch=epoch, step=step, val_rollout_mse=last_val, val_s=time.perf_counter() - v0,
-                           wall_s=wall0 + time.perf_counter() - start)
-                if not math.isfinite(last_val):
-                    log(f"validation MSE at epoch {epoch} is {last_val}")
-                elif last_val < best_val:
-                    best_val = last_val
-                    checkpoint(best_path, epoch, 0)
-            checkpoint(last_path, epoch, 0)
+                    step_in_epoch = i + 1
+                    checkpoint(last_path, epoch, step_in_epoch)
+                step_in_epoch = i + 1
+            else:  # the epoch ran to its end
+                step_in_epoch = 0
+                epoch += 1
+                if (t.validate_every and epoch % t.validate_every == 0) or epoch == t.epochs:
+                    run_validation()
+                checkpoint(last_path, epoch, 0)
+                continue
+            break  # the budget ran out inside the epoch
+        if budget_spent() and val_step != step:  # the budget ended the run: validate its final θ once
+            run_validation()
+            checkpoint(last_path, epoch, step_in_epoch)
     finally:
         bar.close()
         metrics.close()
         vlog.close()
-    return TrainResult(out, epoch, step, best_val, last_val, wall0 + time.perf_counter() - start)
+    return TrainResult(out, epoch, step, best_val, last_val, wall0 + time.perf_counter() - start,
+                       train_s=train_s, budget_stop=budget_spent(), cpu_s=cpu_s)
 
 
 def load_run(run_dir: str | os.PathLike, which: str = "best") -> tuple[RunConfig, dict]:
