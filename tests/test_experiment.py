@@ -140,6 +140,8 @@ def test_killed_grid_resumes_to_the_same_results(data_dir, tmp_path, monkeypatch
     assert any("dropped" in s for s in logs) and any("ltsgns_mesh_s0: done, skipped" in s for s in logs)
     assert _deterministic(read_results(got)) == _deterministic(ref_rows)
     assert (out / "summary.md").exists() and (out / "figures" / "rollout_mse_vs_C.png").stat().st_size > 1000
+    assert (out / "figures" / "last_step_frames.png").stat().st_size > 1000  # LTS-GNS and MGN over the truth
+    assert "last_step_frames.png" in (out / "summary.md").read_text()
     # a finished grid run again changes nothing
     before = read_results(got)
     run_experiment(cfg, out, log=lambda s: None, summarize=False)

@@ -171,6 +171,27 @@ def test_wall_time_budget_bad_values_name_the_field(bad):
         TrainConfig(max_wall_s=bad)
 
 
+def test_a_resume_may_lengthen_the_run_and_reads_older_checkpoints(data_dir, tmp_path):
+    from ltsgns_pyro.train.checkpoint import save_checkpoint
+
+    cfg = replace(MICRO, train=replace(MICRO.train, epochs=3))
+    ref = train(cfg, data_dir, tmp_path / "ref", progress=False, log=lambda s: None)
+    short = replace(cfg, train=replace(cfg.train, epochs=1))
+    train(short, data_dir, tmp_path / "run", progress=False, log=lambda s: None)
+    ck = load_checkpoint(tmp_path / "run" / "last.pt")
+    del ck["config"]["train"]["budget_clock"]  # a checkpoint written before the field existed: its default
+    save_checkpoint(tmp_path / "run" / "last.pt", ck)
+    res = train(cfg, data_dir, tmp_path / "run", resume=True, progress=False, log=lambda s: None)
+    assert res.steps == ref.steps == 9
+    a, b = load_checkpoint(tmp_path / "ref" / "last.pt"), load_checkpoint(tmp_path / "run" / "last.pt")
+    _same(a, b)  # extending a finished 1-epoch run to 3 epochs equals a 3-epoch run
+    ck = load_checkpoint(tmp_path / "run" / "last.pt")
+    ck["config"]["train"]["budget_clock"] = "cpu"
+    save_checkpoint(tmp_path / "run" / "last.pt", ck)
+    with pytest.raises(ValueError, match="budget_clock"):
+        train(cfg, data_dir, tmp_path / "run", resume=True, progress=False)
+
+
 def test_divergence_stops_naming_the_step_and_keeps_the_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
     from ltsgns_pyro.model import LTSGNS
 

@@ -108,5 +108,5 @@ def run_experiment(
     if summarize:
         from ltsgns_pyro.experiment.summary import write_summary
 
-        write_summary(results, out, cfg.task)
+        write_summary(results, out, cfg.task, split=cfg.split, data_dir=data)
     return results

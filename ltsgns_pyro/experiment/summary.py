@@ -144,11 +144,19 @@ def write_figures(stats: dict, out: Path) -> list[Path]:
     return paths
 
 
-def write_summary(results: str | os.PathLike, out_dir: str | os.PathLike, task: str) -> Path:
-    """Write ``OUT/summary.md`` (tables, claims) and the figures from ``results``; returns the summary path."""
+def write_summary(results: str | os.PathLike, out_dir: str | os.PathLike, task: str, split: str = "test",
+                  frames: bool = True, data_dir: str | os.PathLike | None = None) -> Path:
+    """Write ``OUT/summary.md`` (tables, claims) and the figures from ``results``; with ``frames`` also the
+    last-step frames of the finished runs (:mod:`ltsgns_pyro.experiment.frames`; data in ``data_dir``, default
+    ``OUT/data``); returns the summary path."""
     out = Path(out_dir)
     stats = aggregate(results)
     figs = write_figures(stats, out)
+    if frames:
+        from ltsgns_pyro.experiment.frames import write_last_step_frames
+
+        path = write_last_step_frames(out, split=split, data_dir=data_dir)
+        figs = [*figs, *([path] if path is not None else [])]
     lines = [f"# Experiment summary ({task})", "",
              "Mesh-node MSE in normalised coordinates, frames 1..T (t = 0 excluded); mean ± std over seeds (n). "
              "Paper values (SPEC §8) are on SOFA data: compare orderings and ratios, not absolute values.", ""]

@@ -14,6 +14,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ltsgns_pyro.train.config import RunConfig
+
 FORMAT = "ltsgns-pyro-checkpoint"
 VERSION = 1
 
@@ -78,11 +80,15 @@ def check_compatible(
     """Raise ``ValueError`` naming the first differing config field, data split or seed.
 
     The run's length (:data:`RUN_LENGTH`: ``train.epochs``, ``train.max_wall_s``) may change, so a finished run
-    can be extended; no draw depends on it (they are keyed by seed, epoch, task and step)."""
+    can be extended; no draw depends on it (they are keyed by seed, epoch, task and step). A field the
+    checkpoint lacks (added to the config later) compares as its default, the behaviour the run had."""
+    defaults = _flatten(RunConfig().to_dict())
     a, b = _flatten(ck["config"]), _flatten(config)
     for k in sorted(set(a) | set(b)):
         if k in RUN_LENGTH:
             continue
+        if k not in a and k in defaults:
+            a[k] = defaults[k]
         if a.get(k, "<missing>") != b.get(k, "<missing>"):
             raise ValueError(
                 f"checkpoint {path} was made with another config: {k} is {a.get(k, '<missing>')!r} there, "
