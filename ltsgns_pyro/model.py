@@ -82,6 +82,14 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.for_family({name!r}): unknown fields {unknown}")
         return cls(**values)
 
+    @classmethod
+    def cpu(cls) -> ModelConfig:
+        """The 2-core laptop size of the ``*-cpu`` presets, shared by LTS-GNS and MGN(MP) (so that MGN(MP) is
+        LTS-GNS with z ≡ 0 at the same size): H = 64, 3 blocks × 1, decoder 64, 10 basis functions, σ 0.01, the
+        decoder's initial outputs × 0.01 (untrained predictions near the anchor state)."""
+        return cls(latent=64, num_blocks=3, repeats=1, decoder_hidden=64, num_basis=10, sigma=0.01,
+                   decoder_init_scale=0.01)
+
     def replace(self, **changes: Any) -> ModelConfig:
         """A copy with ``changes`` (validated again)."""
         return replace(self, **changes)

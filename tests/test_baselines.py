@@ -255,6 +255,7 @@ def test_presets_are_valid_and_round_trip():
 
     for task, budget in (("plate", 1800.0), ("tissue", 3600.0)):  # one budget for every *-cpu method (issue 11)
         assert ltsgns_preset(f"{task}-cpu").train.max_wall_s == budget
+        assert preset(f"mgn-mp-{task}-cpu").mp == ltsgns_preset(f"{task}-cpu").model  # LTS-GNS with z = 0
         assert all(preset(f"{m}-{task}-cpu").max_wall_s == budget for m in ("mgn", "mgn-m", "mgn-mp"))
 
 

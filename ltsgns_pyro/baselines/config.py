@@ -196,8 +196,9 @@ def _preset(method: str, task: str, size: str) -> BaselineConfig:
         batch_size=mp_batch if method == "mgn-mp" else 32,
     )
     if size == "cpu":
-        cfg = replace(
-            cfg, mgn=replace(mgn, norm_max_updates=1000), max_wall_s=1800.0 if task == "plate" else 3600.0,
+        cfg = replace(  # MGN(MP): the LTS-GNS *-cpu network, so that it is LTS-GNS with z = 0 at the same size
+            cfg, mgn=replace(mgn, norm_max_updates=1000), mp=ModelConfig.cpu(),
+            max_wall_s=1800.0 if task == "plate" else 3600.0,
             batch_size=8 if method == "mgn-mp" else 16, checkpoint_every=500,
         )
     elif size == "tiny":

@@ -173,11 +173,12 @@ def write_summary(results: str | os.PathLike, out_dir: str | os.PathLike, task: 
         lines.append(f"| {claim} | {v} | {r} | {p} |")
     train = [(k, s) for k, s in stats.items() if k[3] == "train_s"]
     if train:
-        lines += ["", "## Training per run: optimiser-step time (s) and steps", ""]
+        lines += ["", "## Training per run: optimiser-step wall and CPU time (s), steps", ""]
         for (m, t, c, _), s in sorted(train):
-            n = stats.get((m, t, c, "train_steps"))
+            n, cpu = stats.get((m, t, c, "train_steps")), stats.get((m, t, c, "train_cpu_s"))
             steps = f", {n[0]:.0f} ± {n[1]:.0f} steps" if n else ""
-            lines.append(f"* {m} {t}: {s[0]:.1f} ± {s[1]:.1f} s{steps} (n={s[2]})")
+            cpu_s = f", CPU {cpu[0]:.1f} ± {cpu[1]:.1f} s" if cpu else ""
+            lines.append(f"* {m} {t}: wall {s[0]:.1f} ± {s[1]:.1f} s{cpu_s}{steps} (n={s[2]})")
     lines += ["", "Figures:", ""] + [f"* [{p.name}](figures/{p.name})" for p in figs]
     path = out / "summary.md"
     write_text_atomic(path, "\n".join(lines) + "\n")

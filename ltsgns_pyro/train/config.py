@@ -322,9 +322,7 @@ def _cpu(task: str) -> RunConfig:
     time; ``epochs`` is only an upper bound)."""
     plate = task == "plate"
     return RunConfig(
-        model=ModelConfig(
-            latent=64, num_blocks=3, repeats=1, decoder_hidden=64, num_basis=10, sigma=0.01, decoder_init_scale=0.01
-        ),
+        model=ModelConfig.cpu(),
         data=DataConfig(
             task=task, num_anchors=5, batch_cost=30.0 if plate else 20.0, max_train_trajectories=60,
             max_val_trajectories=10,
