@@ -10,7 +10,7 @@ from .mcmc import NUTSResult, nuts_posterior
 from .metrics import posterior_accuracy
 from .semtrux import VARIANTS, NonFiniteTargetError, SemtruxConfig
 from .svi import SVI_GUIDES, GradientGMMGuide, SVIRunner
-from .target import CallableTarget, PyroModelTarget, TargetDensity
+from .target import CallableTarget, GradientTarget, PyroModelTarget, TargetDensity
 from .task_guides import TaskFlowGuide, TaskMVNGuide
 
 __all__ = [
@@ -20,6 +20,7 @@ __all__ = [
     "CallableTarget",
     "GMMGuide",
     "GMMTable",
+    "GradientTarget",
     "GradientGMMGuide",
     "NUTSResult",
     "NonFiniteTargetError",

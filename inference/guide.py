@@ -336,7 +336,7 @@ class GMMGuide(PyroModule):
                         "batch's rows (subsample=ids) or pass task_ids"
                     )
                 task_ids = plate.indices
-            target = PyroModelTarget(self.model, args, kwargs, self.site, self.sample_dim, info)
+            target = self._pyro_target(args, kwargs, info)
         elif not isinstance(target, TargetDensity):
             if not callable(target):
                 raise TypeError(f"target must be a TargetDensity or a callable, got {type(target).__name__}")
@@ -359,6 +359,18 @@ class GMMGuide(PyroModule):
         self.last_reward[ids] = state.last_reward
         self.step[ids] = state.step
         return UpdateResult(infos, target.num_evals - evals0)
+
+    def _pyro_target(self, args: tuple, kwargs: dict, info: SiteInfo) -> PyroModelTarget:
+        """The model-path target for these arguments; the previous call's is reused when the arguments are the
+        same objects (its argument validation ran once already, see :meth:`PyroModelTarget.log_density`)."""
+        last: PyroModelTarget | None = getattr(self, "_last_target", None)
+        same = (last is not None and last.info == info and len(last.args) == len(args)
+                and all(a is b for a, b in zip(last.args, args, strict=True)) and last.kwargs.keys() == kwargs.keys()
+                and all(last.kwargs[k] is v for k, v in kwargs.items()))
+        if not same:
+            last = PyroModelTarget(self.model, args, kwargs, self.site, self.sample_dim, info)
+            object.__setattr__(self, "_last_target", last)  # a cache, not a module attribute or state
+        return last  # type: ignore[return-value]
 
     # ------------------------------------------------------------------ conveniences
     def sample_latent(

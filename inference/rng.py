@@ -43,11 +43,13 @@ def _lsr(x: Tensor, s: int) -> Tensor:
 
 
 def _mix(x: Tensor) -> Tensor:
-    """SplitMix64 finaliser: a bijective avalanche of 64-bit integers."""
+    """SplitMix64 finaliser: a bijective avalanche of 64-bit integers (in place on one new tensor)."""
     z = x + _GOLDEN
-    z = (z ^ _lsr(z, 30)) * _M1
-    z = (z ^ _lsr(z, 27)) * _M2
-    return z ^ _lsr(z, 31)
+    for shift, mult in ((30, _M1), (27, _M2)):
+        z ^= _lsr(z, shift)
+        z *= mult
+    z ^= _lsr(z, 31)
+    return z
 
 
 def _mix_int(x: int) -> int:
@@ -73,6 +75,18 @@ def _uniform(bits: Tensor) -> Tensor:
     return (_lsr(bits, 11).to(torch.float64) + 0.5) * (1.0 / (1 << 53))
 
 
+_COUNTERS: dict[int, Tensor] = {}
+
+
+def _mixed_counter(n: int) -> Tensor:
+    """``_mix(arange(n))``, computed once per length (a read-only constant of every draw of that size)."""
+    if n not in _COUNTERS:
+        if len(_COUNTERS) > 64:
+            _COUNTERS.clear()
+        _COUNTERS[n] = _mix(torch.arange(n, dtype=torch.long))
+    return _COUNTERS[n]
+
+
 def task_normal(seed: int, task_ids: Tensor, steps: Tensor, stream: int, shape: tuple[int, ...]) -> Tensor:
     """Standard normals ``[B, *shape]`` (float64), row ``b`` a function of ``(seed, task_ids[b], steps[b], stream)``.
 
@@ -88,8 +102,7 @@ def task_normal(seed: int, task_ids: Tensor, steps: Tensor, stream: int, shape: 
         key = _mix(torch.full_like(task_ids, _signed(seed), dtype=torch.long))
         key = _mix(key ^ task_ids.long())
         key = _mix(key ^ (steps.long() * 0x1000 + int(stream)))
-        idx = torch.arange(2 * ((n + 1) // 2), dtype=torch.long)
-        bits = _mix(key.unsqueeze(-1) + _mix(idx))  # [B, 2m]
+        bits = _mix(key.unsqueeze(-1) + _mixed_counter(2 * ((n + 1) // 2)))  # [B, 2m]
         u = _uniform(bits)
         m = u.shape[-1] // 2
         u1, u2 = u[..., :m], u[..., m:]

@@ -2,10 +2,12 @@ r"""Unnormalised target densities :math:`\log\tilde p(z)` for S samples per task
 
 SEMTRUX needs, for points ``z [S, B, d]``, the per-sample-per-task values
 :math:`\log\tilde p(z_{sb}) = \log p(x_b \mid z_{sb}) + \log p(z_{sb})` and :math:`\nabla_z\log\tilde p`.
-Two sources are supported:
+Three sources are supported:
 
 * :class:`CallableTarget` wraps ``fn(z [S, B, d]) -> log p̃ [S, B]`` (a model's fast path that, for
   example, reuses an encoder output across calls); the gradient comes from autograd.
+* :class:`GradientTarget` wraps ``fn(z) -> (log p̃, ∇ log p̃)`` for a model that offers a vectorised
+  log-density with a closed-form gradient (the toy problems' ``ToyProblem.target()``): no trace, no autograd.
 * :class:`PyroModelTarget` evaluates a Pyro model through effect handlers: the latent site is
   conditioned on ``z`` inside an outer ``pyro.plate`` of size S at ``sample_dim`` (default -2; the model's
   task plate must be at dim -1), the model runs **once** vectorised over all S samples, and the trace's
@@ -38,11 +40,12 @@ import torch
 from pyro.poutine.messenger import Messenger
 from pyro.poutine.runtime import _PYRO_STACK
 from pyro.poutine.subsample_messenger import SubsampleMessenger
-from pyro.poutine.util import site_is_subsample
+from pyro.poutine.util import is_validation_enabled, site_is_subsample
 from torch import Tensor
 
 __all__ = [
     "CallableTarget",
+    "GradientTarget",
     "PyroModelTarget",
     "SiteInfo",
     "TargetDensity",
@@ -250,6 +253,31 @@ class CallableTarget:
         return logp.detach().to(torch.float64), grad.to(torch.float64)
 
 
+class GradientTarget:
+    """A target that computes its own gradient: ``fn(z [S, B, d]) -> (log p̃ [S, B], ∇ log p̃ [S, B, d])``.
+
+    For a model that offers a vectorised log-density with a closed-form gradient (no Pyro trace, no autograd
+    graph): the cheapest target SEMTRUX can be given. ``z`` is cast to ``dtype``; results come back in float64.
+    """
+
+    def __init__(self, fn: Callable[[Tensor], tuple[Tensor, Tensor]], dtype: torch.dtype = torch.float64) -> None:
+        self.fn = fn
+        self.dtype = dtype
+        self.num_evals = 0
+
+    def log_density(self, z: Tensor) -> Tensor:
+        return self.fn(z.to(self.dtype))[0]
+
+    def log_density_and_grad(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        S, B, d = z.shape
+        logp, grad = self.fn(z.detach().to(self.dtype))
+        if tuple(logp.shape) != (S, B) or tuple(grad.shape) != (S, B, d):
+            raise ValueError(f"target must return log p̃ [S={S}, B={B}] and its gradient [S, B, d={d}], got "
+                             f"{list(logp.shape)} and {list(grad.shape)}")
+        self.num_evals += S * B
+        return logp.detach().to(torch.float64), grad.detach().to(torch.float64)
+
+
 class PyroModelTarget(CallableTarget):
     """``log p̃`` of a Pyro model's site, evaluated with ``condition`` + ``trace`` under a sample plate."""
 
@@ -268,9 +296,27 @@ class PyroModelTarget(CallableTarget):
         self.site = site
         self.sample_dim = sample_dim
         self.info = info if info is not None else inspect_site(model, self.args, self.kwargs, site)
+        self._validated = False  # a first validated evaluation happened (see log_density)
         super().__init__(self.log_density, self.info.dtype)
 
     def log_density(self, z: Tensor) -> Tensor:  # type: ignore[override]
+        """``log p̃ [S, B]`` at ``z [S, B, d]``.
+
+        Pyro's argument and support validation (when enabled) runs on the first call; later calls run the
+        model with validation off (it checks every distribution's parameters and values, about 15 % of the
+        evaluation) and repeat the call validated whenever the result is not finite, so an invalid value
+        still raises the validation error (see below) and a valid ``-inf`` is returned as before.
+        """
+        if self._validated or not is_validation_enabled():
+            with pyro.validation_enabled(False):
+                total = self._evaluate(z)
+            if bool(torch.isfinite(total).all()) or not is_validation_enabled():
+                return total
+        total = self._evaluate(z)
+        self._validated = True
+        return total
+
+    def _evaluate(self, z: Tensor) -> Tensor:
         S, B, _ = z.shape
         try:
             with poutine.block(), pyro.plate("_semtrux_samples", S, dim=self.sample_dim):

@@ -29,10 +29,21 @@ import pyro.poutine as poutine
 import torch
 from torch import Tensor
 
+from .target import GradientTarget
+
 __all__ = [
-    "ToyProblem", "banana_model", "bimodal_model", "linear_gaussian_model", "make_banana", "make_bimodal",
-    "make_linear_gaussian",
+    "ToyProblem", "banana_density", "banana_model", "bimodal_density", "bimodal_model", "linear_gaussian_density",
+    "linear_gaussian_model", "make_banana", "make_bimodal", "make_linear_gaussian",
 ]
+
+
+def _apply(A: Tensor, z: Tensor) -> Tensor:
+    """``A_b z_b`` for ``A [B, m, d]`` and ``z [..., B, d]`` -> ``[..., B, m]``.
+
+    One batched product per task over all leading sample dims (``einsum``); ``A @ z.unsqueeze(-1)`` would
+    broadcast ``A`` to ``[..., B, m, d]`` and cost about 20x more for S = 120 samples of 64 tasks.
+    """
+    return torch.einsum("bmd,...bd->...bm", A, z)
 
 
 def linear_gaussian_model(A: Tensor, y: Tensor, sigma: float, mask: Tensor | None = None) -> Tensor:
@@ -40,7 +51,7 @@ def linear_gaussian_model(A: Tensor, y: Tensor, sigma: float, mask: Tensor | Non
     B, _, d = A.shape
     with pyro.plate("tasks", B, dim=-1):
         z = pyro.sample("z", dist.Normal(A.new_zeros(d), 1.0).to_event(1))
-        mean = (A @ z.unsqueeze(-1)).squeeze(-1)
+        mean = _apply(A, z)
         with poutine.mask(mask=mask if mask is not None else True):
             pyro.sample("y", dist.Normal(mean, sigma).to_event(1), obs=y)
     return z
@@ -52,7 +63,7 @@ def bimodal_model(y_sq: Tensor, A: Tensor, y_lin: Tensor, sigma_sq: float, sigma
     with pyro.plate("tasks", B, dim=-1):
         z = pyro.sample("z", dist.Normal(A.new_zeros(d1 + 1), 1.0).to_event(1))
         pyro.sample("y_sq", dist.Normal(z[..., 0] ** 2, sigma_sq), obs=y_sq)
-        mean = (A @ z[..., 1:].unsqueeze(-1)).squeeze(-1)
+        mean = _apply(A, z[..., 1:])
         pyro.sample("y_lin", dist.Normal(mean, sigma_lin).to_event(1), obs=y_lin)
     return z
 
@@ -63,9 +74,67 @@ def banana_model(y_b: Tensor, A: Tensor, y_lin: Tensor, beta: float, sigma_b: fl
     with pyro.plate("tasks", B, dim=-1):
         z = pyro.sample("z", dist.Normal(A.new_zeros(d2 + 2), 1.0).to_event(1))
         pyro.sample("y_b", dist.Normal(z[..., 1] + beta * z[..., 0] ** 2, sigma_b), obs=y_b)
-        mean = (A @ z[..., 2:].unsqueeze(-1)).squeeze(-1)
+        mean = _apply(A, z[..., 2:])
         pyro.sample("y_lin", dist.Normal(mean, sigma_lin).to_event(1), obs=y_lin)
     return z
+
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _normal_terms(resid: Tensor, sigma: float) -> Tensor:
+    """``Σ log N(resid; 0, σ²)`` over the last dim (Pyro's ``Normal.log_prob``, constants included)."""
+    return -0.5 * (resid * resid).sum(-1) / sigma**2 - resid.shape[-1] * (math.log(sigma) + _HALF_LOG_2PI)
+
+
+def _prior_and_linear(z: Tensor, A: Tensor, y: Tensor, sigma: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Standard-normal prior over all of ``z [S, B, d]`` plus ``y ~ N(A z_{-m:}, σ²)`` over its last
+    ``A.shape[-1]`` coordinates: ``(prior [S, B], linear log-likelihood [S, B], its gradient [S, B, m])``."""
+    zl = z[..., z.shape[-1] - A.shape[-1]:]
+    resid = y - _apply(A, zl)
+    prior = -0.5 * (z * z).sum(-1) - z.shape[-1] * _HALF_LOG_2PI
+    return prior, _normal_terms(resid, sigma), torch.einsum("bmd,...bm->...bd", A, resid) / sigma**2
+
+
+def linear_gaussian_density(A: Tensor, y: Tensor, sigma: float,
+                            mask: Tensor | None = None) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+    """``z [S, B, d] -> (log p̃, ∇ log p̃)`` of :func:`linear_gaussian_model`: ``∇ = -z + m_b A^T(y - Az)/σ²``."""
+    m = (mask if mask is not None else torch.ones(A.shape[0], dtype=torch.bool)).to(A.dtype)
+
+    def density(z: Tensor) -> tuple[Tensor, Tensor]:
+        prior, lik, g = _prior_and_linear(z, A, y, sigma)
+        return prior + m * lik, m[:, None] * g - z
+
+    return density
+
+
+def bimodal_density(y_sq: Tensor, A: Tensor, y_lin: Tensor, sigma_sq: float,
+                    sigma_lin: float) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+    """``z -> (log p̃, ∇ log p̃)`` of :func:`bimodal_model` (∂/∂z_1 of the square term: 2 z_1 (y - z_1²)/σ²)."""
+
+    def density(z: Tensor) -> tuple[Tensor, Tensor]:
+        prior, lik, g = _prior_and_linear(z, A, y_lin, sigma_lin)
+        r = y_sq - z[..., 0] ** 2
+        sq = _normal_terms(r.unsqueeze(-1), sigma_sq)
+        grad = torch.cat([(2.0 * z[..., 0] * r / sigma_sq**2).unsqueeze(-1), g], dim=-1) - z
+        return prior + sq + lik, grad
+
+    return density
+
+
+def banana_density(y_b: Tensor, A: Tensor, y_lin: Tensor, beta: float, sigma_b: float,
+                   sigma_lin: float) -> Callable[[Tensor], tuple[Tensor, Tensor]]:
+    """``z -> (log p̃, ∇ log p̃)`` of :func:`banana_model` (residual r = y - z_2 - β z_1²)."""
+
+    def density(z: Tensor) -> tuple[Tensor, Tensor]:
+        prior, lik, g = _prior_and_linear(z, A, y_lin, sigma_lin)
+        r = y_b - z[..., 1] - beta * z[..., 0] ** 2
+        ban = _normal_terms(r.unsqueeze(-1), sigma_b)
+        dr = r / sigma_b**2
+        grad = torch.cat([torch.stack([2.0 * beta * z[..., 0] * dr, dr], dim=-1), g], dim=-1) - z
+        return prior + ban + lik, grad
+
+    return density
 
 
 @dataclass
@@ -78,6 +147,15 @@ class ToyProblem:
     cov: Tensor  # [B, d, d] float64
     sampler: Callable[[int, int], Tensor] = field(repr=False)
     log_evidence: Tensor | None = None  # [B]
+    density: Callable[[Tensor], tuple[Tensor, Tensor]] | None = field(default=None, repr=False)
+
+    def target(self) -> GradientTarget:
+        """The model's log p̃ and its closed-form gradient as a :class:`~inference.target.GradientTarget`
+        (the same numbers as the Pyro model path, ``PyroModelTarget(model, args)``, to round-off)."""
+        if self.density is None:
+            raise ValueError("this ToyProblem has no closed-form density")
+        dtype = next(a.dtype for a in self.args if isinstance(a, Tensor) and a.is_floating_point())
+        return GradientTarget(self.density, dtype)
 
     def exact_samples(self, num_samples: int, seed: int = 0) -> Tensor:
         """``[n, B, d]`` float64 samples of the exact posterior."""
@@ -138,7 +216,8 @@ def make_linear_gaussian(
     mask = torch.ones(B, dtype=torch.bool) if mask is None else mask
     mean, cov, log_ev = _gaussian_posterior(A, y, sigma, mask)
     args = (A.to(dtype), y.to(dtype), sigma, mask)
-    return ToyProblem(linear_gaussian_model, args, mean, cov, _gaussian_sampler(mean, cov), log_ev)
+    return ToyProblem(linear_gaussian_model, args, mean, cov, _gaussian_sampler(mean, cov), log_ev,
+                      linear_gaussian_density(*args))
 
 
 def _linear_gaussian_rest(
@@ -195,7 +274,7 @@ def make_bimodal(
         return torch.cat([z1, rest(n, seed + 1)], dim=-1)
 
     args = (y1.to(dtype), A.to(dtype), y_lin.to(dtype), sigma_sq, sigma_lin)
-    return ToyProblem(bimodal_model, args, mean, cov, sampler, None)
+    return ToyProblem(bimodal_model, args, mean, cov, sampler, None, bimodal_density(*args))
 
 
 def make_banana(
@@ -240,4 +319,4 @@ def make_banana(
         return torch.cat([torch.stack([z1, z2], -1).transpose(0, 1), rest(n, seed + 1)], dim=-1)
 
     args = (y_b.to(dtype), A.to(dtype), y_lin.to(dtype), beta, sigma_b, sigma_lin)
-    return ToyProblem(banana_model, args, mean, cov, sampler, None)
+    return ToyProblem(banana_model, args, mean, cov, sampler, None, banana_density(*args))

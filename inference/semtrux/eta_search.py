@@ -47,6 +47,11 @@ class EtaProblem:
     valid: Tensor  # [B, K] the estimate was finite
     LV: Tensor  # [B, K, d, d] L V: the candidate is mu + LV (c / (eta + lam)), cov LV diag(eta / (eta + lam)) (LV)^T
 
+    def __post_init__(self) -> None:  # per-problem constants of every KL evaluation
+        self.lam_min = self.lam.min(-1).values  # [B, K]: positive definite iff eta > -lam_min
+        self.lam2 = self.lam * self.lam
+        self.c2 = self.c * self.c
+
 
 def eta_problem(chol: Tensor, R: Tensor, r: Tensor, means: Tensor) -> EtaProblem:
     """Eigendecomposition of ``LᵀRL`` and the rotated gradient for every component (one ``eigh`` call)."""
@@ -88,16 +93,21 @@ def closed_form_candidate(p: EtaProblem, means: Tensor, log_eta: Tensor) -> tupl
 
 
 def closed_form_kl(p: EtaProblem, log_eta: Tensor) -> tuple[Tensor, Tensor]:
-    """``(KL, dKL/dlog η)`` at ``log_eta [..., B, K]``; ``+inf`` where the candidate is not positive definite."""
-    eta = torch.exp(log_eta).unsqueeze(-1)
-    t = eta + p.lam
-    pd = (t > 0).all(-1)
-    t = torch.where(t > 0, t, torch.ones_like(t))
-    x = eta / t
-    kl = 0.5 * (x - 1.0 - torch.log(x) + p.c * p.c / (t * t)).sum(-1)
-    dkl_deta = -0.5 * (p.lam * p.lam / (eta * t * t) + 2.0 * p.c * p.c / (t * t * t)).sum(-1)
-    inf = torch.full_like(kl, torch.inf)
-    return torch.where(pd, kl, inf), torch.where(pd, dkl_deta * eta.squeeze(-1), torch.zeros_like(kl))
+    r"""``(KL, dKL/dlog η)`` at ``log_eta [..., B, K]``; ``+inf`` where the candidate is not positive definite.
+
+    With :math:`s_i = 1/(\eta+\lambda_i)` and :math:`x_i = \eta s_i`:
+    :math:`\mathrm{KL} = \tfrac12\sum_i [x_i - 1 - \log x_i + c_i^2 s_i^2]` and
+    :math:`d\mathrm{KL}/d\log\eta = -\tfrac12\sum_i s_i^2(\lambda_i^2 + 2 c_i^2 x_i)` (the module formula times η).
+    """
+    eta = torch.exp(log_eta)
+    pd = eta > -p.lam_min
+    eta = eta.unsqueeze(-1)
+    inv = 1.0 / torch.where(pd.unsqueeze(-1), eta + p.lam, torch.ones_like(p.lam))
+    x = eta * inv
+    inv2 = inv * inv
+    kl = 0.5 * (x - torch.log(x) + p.c2 * inv2).sum(-1) - 0.5 * p.lam.shape[-1]
+    dkl = -0.5 * (inv2 * (p.lam2 + 2.0 * p.c2 * x)).sum(-1)
+    return torch.where(pd, kl, torch.inf), torch.where(pd, dkl, 0.0)
 
 
 def newton_log_eta(
@@ -117,11 +127,11 @@ def newton_log_eta(
     # bracket [lo, hi] with phi(lo) > 0 (or not PD) and phi(hi) <= 0; start at η = 1 or just above the
     # positive-definiteness boundary η = -λ_min
     lo = zeros.clone()
-    lam_min = p.lam.min(-1).values
+    lam_min = p.lam_min
     boundary = torch.log(torch.clamp(-lam_min, min=1.0))
     # start from the large-η asymptote KL ≈ (Σλ²/4 + Σc²/2) / η², clipped to the PD domain and the bracket
-    asym = 0.5 * torch.log((0.25 * (p.lam * p.lam).sum(-1) + 0.5 * (p.c * p.c).sum(-1)) / eps)
-    start = torch.maximum(torch.nan_to_num(asym, nan=0.0, posinf=max_log_eta, neginf=0.0), zeros)
+    asym = 0.5 * torch.log((0.25 * p.lam2.sum(-1) + 0.5 * p.c2.sum(-1)) / eps)
+    start = torch.clamp(torch.nan_to_num(asym, nan=0.0, posinf=max_log_eta, neginf=0.0), min=0.0)
     start = torch.where(lam_min < -1.0, torch.maximum(start, boundary + 1e-3), start)
     u = torch.minimum(start, hi)
     for _ in range(iters):
