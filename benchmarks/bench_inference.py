@@ -2,10 +2,10 @@
 
 Three problems, each with an exact reference posterior, 8-dimensional latent per task:
 
-(a) linear-Gaussian, 64 tasks — threshold ``moment_err`` (whitened mean + covariance error);
-(b) bimodal (``y ~ N(z_1², σ²)`` plus linear observations of the rest), 16 tasks — threshold on the
-    sliced Wasserstein distance ``swd`` to exact samples (a one-mode fit cannot reach it);
-(c) banana (``y ~ N(z_2 + z_1², σ²)`` plus linear observations), 16 tasks — threshold on ``swd``.
+(a) linear-Gaussian, 64 tasks (``--quick``: 16) — threshold ``moment_err`` (whitened mean + covariance error);
+(b) bimodal (``y ~ N(z_1², σ²)`` plus linear observations of the rest), 16 tasks (``--quick``: 8) — threshold
+    on the sliced Wasserstein distance ``swd`` to exact samples (a one-mode fit cannot reach it);
+(c) banana (``y ~ N(z_2 + z_1², σ²)`` plus linear observations), 16 tasks (``--quick``: 8) — threshold on ``swd``.
 
 Methods: SEMTRUX (``GMMGuide``, K = 3, default settings) and four SVI guides that respect the task plate
 (one parameter set per task): ``AutoNormal`` (diagonal Gaussian), ``TaskMVN`` (full-covariance Gaussian),
@@ -13,17 +13,22 @@ Methods: SEMTRUX (``GMMGuide``, K = 3, default settings) and four SVI guides tha
 ``ClippedAdam`` (16 vectorised ELBO particles; 6 per component for the mixture), and NUTS.
 
 Fairness: every guide's learning rate and per-step decay are chosen on a grid on a separate *tuning*
-problem (the same kind of problem with another seed), by the fewest steps to the threshold (ties and
-misses by the lowest error); all methods get a warm-up call before timing; the evaluation budgets are
-geometric grids with the same ratio (1.15) for SEMTRUX iterations and SVI steps, each method stops
-at the first evaluation that meets the threshold; NUTS keeps enough samples for the threshold (its
-sampling error at 500 samples is well below it). Only training time counts (not the evaluations). All
-methods run single-threaded in this process, SEMTRUX and SVI side by side in the same run.
+problem of each kind (the same family and sizes with another seed, 100; never the evaluation tasks), by the
+fewest steps to the threshold (ties and misses by the lowest error); all methods get a warm-up call before
+timing; the evaluation budgets are geometric grids with the same ratio (1.15) for SEMTRUX iterations and SVI
+steps, each method stops at the first evaluation that meets the threshold; NUTS keeps enough samples for the
+threshold (its sampling error at 500 samples is well below it). Only training time counts (not the
+evaluations). All methods run single-threaded in this process, SEMTRUX and SVI side by side in the same run.
 
 Prints one line per problem ``problem=NAME semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z``
 and, last, the line for (a) ``semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z``
-(``inf`` = not reached within the budgets, or not run: ``--quick`` runs NUTS on (a) only). CSV + PNG per
-problem in ``--out``. ``--quick`` uses a 2-point learning-rate grid (decay 0.995) and shorter budgets.
+(``inf`` = not reached within the budgets; ``nan`` = not run). CSV + PNG per problem in ``--out``.
+
+``--quick`` (about 80 s of CPU time; wall time grows with the machine's load) keeps the protocol with fewer
+tasks, a 2-point learning-rate grid (decay 0.995) tuned over at most 200 steps, SVI budgets up to 1000 steps
+(the quick problems' guides that reach the threshold do so within 450 steps on (a); GMMGradient's swd on (c)
+stalls at 0.103 from step 757 on) and SEMTRUX up to 60 iterations, and leaves NUTS out (``nuts_s=nan``: about
+25 s of CPU time for 500 samples on (a) alone).
 
 Usage: ``python benchmarks/bench_inference.py [--quick] [--out runs/bench_inference]``
 """
@@ -57,36 +62,52 @@ def geometric(lo: float, hi: float, ratio: float = 1.15) -> list[int]:
 
 
 def problems(quick: bool) -> dict[str, dict[str, Any]]:
-    """Evaluation and tuning problems, threshold key and value per problem."""
+    """Evaluation and tuning problems, threshold key and value per problem.
+
+    Every problem has a tuning twin: the same family and sizes, another seed (100), never the evaluation tasks.
+    ``--quick`` uses fewer tasks: 16 / 8 / 8 (tuning twins 8), the full run 64 / 16 / 16 (tuning twins 16); d = 8
+    throughout (at d = 4 the banana's curved coordinates weigh more in the sliced distance and no method reaches
+    the threshold within the quick budgets).
+    """
+    n_lin, n_nl, n_tune = (16, 8, 8) if quick else (64, 16, 16)
     return {
         "linear_gaussian": {
-            "eval": make_linear_gaussian(num_tasks=64, dim=8, num_obs=8, sigma=0.5, seed=0),
-            "tune": make_linear_gaussian(num_tasks=16, dim=8, num_obs=8, sigma=0.5, seed=100),
+            "eval": make_linear_gaussian(num_tasks=n_lin, dim=8, num_obs=8, sigma=0.5, seed=0),
+            "tune": make_linear_gaussian(num_tasks=n_tune, dim=8, num_obs=8, sigma=0.5, seed=100),
             "key": "moment_err", "threshold": 0.35},
         "bimodal": {
-            "eval": make_bimodal(num_tasks=16, dim=8, sigma_sq=0.3, y_sq=1.0, seed=0),
-            "tune": None, "key": "swd", "threshold": 0.10},
+            "eval": make_bimodal(num_tasks=n_nl, dim=8, sigma_sq=0.3, y_sq=1.0, seed=0),
+            "tune": make_bimodal(num_tasks=n_tune, dim=8, sigma_sq=0.3, y_sq=1.0, seed=100),
+            "key": "swd", "threshold": 0.10},
         "banana": {
-            "eval": make_banana(num_tasks=16, dim=8, seed=0),
-            "tune": make_banana(num_tasks=16, dim=8, seed=100),
+            "eval": make_banana(num_tasks=n_nl, dim=8, seed=0),
+            "tune": make_banana(num_tasks=n_tune, dim=8, seed=100),
             "key": "swd", "threshold": 0.10},
     }
 
 
 def tune(prob: ToyProblem, key: str, threshold: float, quick: bool, n_eval: int) -> dict[str, dict]:
-    """Per guide, the (lr, decay) with the fewest steps to the threshold on the tuning problem."""
+    """Per guide, the (lr, decay) with the fewest steps to the threshold on the tuning problem (ties and misses:
+    the lowest error). Once a setting has reached the threshold in n steps, later settings run at most n steps:
+    they cannot need fewer, so the choice is the one the full grid would make."""
     lrs = [0.03, 0.1] if quick else [0.01, 0.03, 0.1, 0.3]
     decays = [0.995] if quick else [1.0, 0.995]
-    budgets = geometric(25, 400 if quick else 800, 1.3)
+    budgets = geometric(25, 200 if quick else 800, 1.3)
     best: dict[str, dict] = {}
     for guide in SVI:
         grid = [(lr / (3 if guide == "TaskFlow" else 1), dec) for lr, dec in itertools.product(lrs, decays)]
         labels = [f"{guide}@lr={lr:g},decay={dec:g}" for lr, dec in grid]
         opts = {lab: {"lr": lr, "lr_decay": dec, "num_particles": PARTICLES[guide]}
                 for lab, (lr, dec) in zip(labels, grid, strict=True)}
-        rows = compare(prob.model, prob.args, methods=labels, budgets=budgets, reference=prob, num_eval_samples=n_eval,
-                       elbo_particles=0, method_options=opts, warmup=False,
-                       stop_when=lambda r: r[key] <= threshold)
+        rows: list[dict] = []
+        cap = math.inf
+        for label in labels:
+            mine = compare(prob.model, prob.args, methods=[label], budgets=[b for b in budgets if b <= cap],
+                           reference=prob, num_eval_samples=n_eval, elbo_particles=0, method_options=opts,
+                           warmup=False, stop_when=lambda r: r[key] <= threshold)
+            rows += mine
+            hit = [r["iterations"] for r in mine if not r["error"] and r[key] <= threshold]
+            cap = min(cap, hit[0]) if hit else cap
 
         def score(label: str, rows: list[dict] = rows) -> tuple[float, float]:
             mine = [r for r in rows if r["method"] == label and not r["error"]]
@@ -108,14 +129,16 @@ def run_problem(name: str, spec: dict, tuned: dict[str, dict], quick: bool, out:
     prob, key, threshold = spec["eval"], spec["key"], spec["threshold"]
     stop = (lambda r: r[key] <= threshold)  # noqa: E731
     sem_budgets = geometric(2, 60 if quick else 200)
-    svi_budgets = geometric(20, 1500 if quick else 3000)
+    svi_budgets = geometric(20, 1000 if quick else 3000)
     rows = compare(prob.model, prob.args, methods=["SEMTRUX"], budgets=sem_budgets, reference=prob,
                    num_eval_samples=n_eval, elbo_particles=0, stop_when=stop, extra_metrics=extra)
     for guide in SVI:
         rows += compare(prob.model, prob.args, methods=[guide], budgets=svi_budgets, reference=prob,
                         num_eval_samples=n_eval, elbo_particles=0, method_options={guide: tuned[guide]},
                         stop_when=stop, extra_metrics=extra)
-    nuts_budgets = ([500] if quick else [300, 600]) if name == "linear_gaussian" else ([] if quick else [500])
+    # NUTS (one chain over all tasks' latents) needs ~500 kept samples for the threshold: 25 s CPU on the 16-task
+    # linear problem alone, so --quick leaves it out (nuts_s=nan); the full run has it on every problem
+    nuts_budgets = [] if quick else ([300, 600] if name == "linear_gaussian" else [500])
     if nuts_budgets:
         rows += compare(prob.model, prob.args, methods=["NUTS"], budgets=nuts_budgets, reference=prob,
                         num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}},
@@ -138,7 +161,7 @@ def run_problem(name: str, spec: dict, tuned: dict[str, dict], quick: bool, out:
     svi = [(hits[g][0], g) for g in SVI if hits.get(g)]
     best_svi_s, best_svi = min(svi) if svi else (math.inf, "none")
     semtrux_s = sem[0] if sem else math.inf
-    nuts_s = hits["NUTS"][0] if hits.get("NUTS") else math.inf
+    nuts_s = (hits["NUTS"][0] if hits.get("NUTS") else math.inf) if "NUTS" in hits else math.nan
     speedup = best_svi_s / semtrux_s if math.isfinite(semtrux_s) else math.nan
     return {"semtrux_s": semtrux_s, "best_svi_s": best_svi_s, "best_svi": best_svi, "speedup": speedup,
             "nuts_s": nuts_s}
@@ -157,30 +180,29 @@ def fmt(r: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="smaller tuning grid and budgets (~5 min loaded)")
+    parser.add_argument("--quick", action="store_true",
+                        help="fewer tasks, smaller tuning grid and budgets, no NUTS (~80 s CPU)")
     parser.add_argument("--out", default="runs/bench_inference")
     parser.add_argument("--only", default=None, help="comma-separated problems (default: all)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n_eval = 1000 if args.quick else 2000
     specs = problems(args.quick)
     names = list(specs) if args.only is None else args.only.split(",")
     tuned: dict[str, dict[str, dict]] = {}
     for name in names:
         spec = specs[name]
-        if spec["tune"] is not None:
-            print(f"tuning on the {name} tuning problem (seed 100, not the evaluation tasks)", flush=True)
-            tuned[name] = tune(spec["tune"], spec["key"], spec["threshold"], args.quick, min(n_eval, 1000))
+        print(f"tuning on the {name} tuning problem (seed 100, not the evaluation tasks)", flush=True)
+        tuned[name] = tune(spec["tune"], spec["key"], spec["threshold"], args.quick, min(n_eval, 1000))
     results = {}
     for name in names:
-        # the bimodal problem has no tuning twin: it uses the linear-Gaussian tuning (a Gaussian-family setting)
-        t = tuned.get(name) or tuned.get("linear_gaussian") or next(iter(tuned.values()))
-        results[name] = run_problem(name, specs[name], t, args.quick, out, n_eval,
+        results[name] = run_problem(name, specs[name], tuned[name], args.quick, out, n_eval,
                                     mode_metrics if name == "bimodal" else None)
-    print(f"total benchmark time {time.perf_counter() - t0:.1f}s; CSV and PNG in {out}")
+    print(f"total benchmark time {time.perf_counter() - t0:.1f}s wall, {time.process_time() - c0:.1f}s CPU; "
+          f"CSV and PNG in {out}")
     for name, r in results.items():
         print(f"problem={name} {fmt(r)}")
     print(fmt(results.get("linear_gaussian", next(iter(results.values())))))
