@@ -230,6 +230,38 @@ def unbatch_graphs(graph: Graph) -> list[Graph]:
     return out
 
 
+def split_graphs(graph: Graph, copy: bool = True) -> list[Graph]:
+    """The graphs of a batch whose edges are grouped graph by graph (:func:`batch_graphs`' order, or
+    ``BatchGraphBuilder(..., graph_major=True)``); ``batch_graphs(split_graphs(g))`` equals ``g`` bit for bit.
+
+    ``copy=False`` gives views into one fresh copy of the batch's tensors (cheap; the pieces keep that copy
+    alive together), ``copy=True`` independent tensors per graph (for a cache that evicts graphs one by one).
+    Batches in another edge order go through :func:`unbatch_graphs`.
+    """
+    b = graph.num_graphs
+    edge_graph = graph.batch[graph.edge_index[0]]
+    if edge_graph.numel() and bool((edge_graph[1:] < edge_graph[:-1]).any()):
+        return unbatch_graphs(graph)
+    edges = torch.bincount(edge_graph, minlength=b).tolist()
+    nodes = (graph.node_ptr[1:] - graph.node_ptr[:-1]).tolist()
+    local = graph.edge_index - graph.node_ptr[:-1][edge_graph]  # a fresh tensor
+    fresh = (lambda t: t) if copy else torch.clone  # with copy, every piece is cloned below
+    parts = zip(
+        fresh(graph.node_features).split(nodes),
+        local.split(edges, 1),
+        fresh(graph.edge_features).split(edges),
+        fresh(graph.node_type).split(nodes),
+        fresh(graph.num_mesh_nodes).split(1),
+        strict=True,
+    )
+    out = []
+    for nf, ei, ef, nt, nm in parts:
+        if copy:
+            nf, ei, ef, nt, nm = nf.clone(), ei.clone(), ef.clone(), nt.clone(), nm.clone()
+        out.append(Graph(nf, ei, ef, nt, torch.tensor([0, nt.numel()]), nm))
+    return out
+
+
 def mesh_node_index(graph: Graph) -> torch.Tensor:
     """``[G, N_mesh]`` indices of the mesh nodes of every graph (all graphs must have equal mesh size)."""
     n = graph.num_mesh_nodes
@@ -272,6 +304,67 @@ class AnchorGraphBuilder:
     def batch(self, graphs: Sequence[Graph]) -> Graph:
         return batch_graphs(graphs)
 
+    def batch_at(
+        self, trajs: Sequence[Trajectory], anchors: Sequence[int], dtype: torch.dtype = torch.float32
+    ) -> Graph:
+        """``batch_graphs([self(tr, a, dtype) for tr, a in zip(trajs, anchors)])``, bit for bit, in one pass.
+
+        When the trajectories share their mesh and collider topology (``edges``, ``collider_faces``: the same
+        arrays or equal ones) the B graphs are built by one :class:`BatchGraphBuilder` call (float64, edges in
+        graph-major order, cast to ``dtype`` at the end, as :func:`build_graph` does), about 10x cheaper than B
+        separate builds; otherwise, or for a subclass that builds its graphs differently, graph by graph.
+        """
+        anchors = [int(a) for a in anchors]
+        if len(trajs) != len(anchors) or not trajs:
+            raise ValueError(f"AnchorGraphBuilder.batch_at: {len(trajs)} trajectories and {len(anchors)} anchors")
+        first = trajs[0]
+        same = type(self).__call__ is AnchorGraphBuilder.__call__ and all(
+            _same_array(tr.edges, first.edges)
+            and _same_array(tr.collider_faces, first.collider_faces)
+            and tr.mesh_pos.shape[1:] == first.mesh_pos.shape[1:]
+            and tr.collider_pos.shape[1:] == first.collider_pos.shape[1:]
+            and tr.num_steps == first.num_steps
+            for tr in trajs
+        )
+        if not same:
+            return batch_graphs([self(tr, a, dtype) for tr, a in zip(trajs, anchors, strict=True)])
+        steps = first.num_steps
+        if min(anchors) < 0 or max(anchors) > steps:
+            raise ValueError(f"AnchorGraphBuilder: anchors {anchors} outside [0, {steps}]")
+        rest = np.stack([tr.mesh_pos[0] for tr in trajs])
+        now = np.stack([tr.mesh_pos[a] for tr, a in zip(trajs, anchors, strict=True)])
+        f64 = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))  # noqa: E731
+        c = cv = None
+        if self.spec.has_collider:
+            nxt = [min(a + 1, steps) for a in anchors]
+            c = np.stack([tr.collider_pos[a] for tr, a in zip(trajs, anchors, strict=True)])
+            after = np.stack([tr.collider_pos[k] for tr, k in zip(trajs, nxt, strict=True)])
+            before = np.stack([tr.collider_pos[k - 1] for tr, k in zip(trajs, nxt, strict=True)])
+            c, cv = f64(c), f64((after - before) * steps)
+        g = self._builder(first.edges, first.collider_faces)(f64(rest), f64(now), c, cv, graph_major=True)
+        g.node_features, g.edge_features = g.node_features.to(dtype), g.edge_features.to(dtype)
+        return g
+
+    def _builder(self, edges: np.ndarray, collider_faces: np.ndarray) -> BatchGraphBuilder:
+        """The batched builder of one topology (the last few kept: a task set has one topology)."""
+        cache = self.__dict__.setdefault("_builders", [])
+        for e, cf, builder in cache:
+            if _same_array(e, edges) and _same_array(cf, collider_faces):
+                return builder
+        builder = BatchGraphBuilder(self.spec, edges, collider_faces)
+        cache.insert(0, (edges, collider_faces, builder))
+        del cache[4:]
+        return builder
+
+
+def _same_array(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Identical or equal arrays (identity first: task sets share one topology array between trajectories)."""
+    if a is b:
+        return True
+    if a is None or b is None:
+        return False
+    return a.shape == b.shape and np.array_equal(a, b)
+
 
 # ---- torch-native batched builder (SPEC §3; for MGN rollouts on predicted positions) -----------------------
 
@@ -285,15 +378,45 @@ def radius_pairs(
         collider_now: ``[B, M, D]`` kinematic positions; mesh_now: ``[B, N, D]`` mesh positions.
     Returns:
         ``(graph, collider, mesh)`` long ``[P]`` each, ordered by graph, kinematic node, then distance
-        rank (the order :func:`build_graph` uses within one graph). Torch ops only (``cdist`` + ``topk``).
+        (equal distances by mesh index): the order :func:`build_graph` uses within one graph. Torch ops only:
+        ``cdist``, then a sort of the pairs inside the radius only (a few per kinematic node), not a
+        ``topk`` over all mesh nodes.
     """
-    b, m, _ = collider_now.shape
-    k = min(max_neighbors, mesh_now.shape[1])
-    dist, nearest = torch.cdist(collider_now, mesh_now).topk(k, dim=2, largest=False)  # [B, M, k]
-    keep = dist < radius
-    gi = torch.arange(b, device=keep.device).view(b, 1, 1).expand(b, m, k)[keep]
-    ci = torch.arange(m, device=keep.device).view(1, m, 1).expand(b, m, k)[keep]
-    return gi, ci, nearest[keep]
+    b, m, n = collider_now.shape[0], collider_now.shape[1], mesh_now.shape[1]
+    dist = torch.cdist(collider_now, mesh_now).reshape(b * m, n)
+    row, mesh = (dist < radius).nonzero(as_tuple=True)  # row-major: row, then mesh index
+    order = torch.sort(dist[row, mesh], stable=True).indices
+    order = order[torch.sort(row[order], stable=True).indices]  # by row, then distance, then mesh index
+    row, mesh = row[order], mesh[order]
+    if row.numel():
+        counts = torch.bincount(row, minlength=b * m)
+        if int(counts.max()) > max_neighbors:  # keep the max_neighbors nearest of each kinematic node
+            start = torch.cumsum(counts, 0) - counts
+            keep = torch.arange(row.numel(), device=row.device) - start[row] < max_neighbors
+            row, mesh = row[keep], mesh[keep]
+    return torch.div(row, m, rounding_mode="floor"), row % m, mesh
+
+
+def _graph_major(
+    edge_index: torch.Tensor, edge_features: torch.Tensor, b: int, mesh: int, coll: int, pair_graph: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reorder family-major edges (``b·mesh`` mesh, ``b·coll`` collider, then the radius pairs twice, ordered by
+    graph ``pair_graph``) graph by graph, keeping the family order inside every graph."""
+    dev = edge_index.device
+    pairs = torch.bincount(pair_graph, minlength=b)  # radius pairs per graph
+    start = torch.cumsum(mesh + coll + 2 * pairs, 0) - (mesh + coll + 2 * pairs)  # first edge of every graph
+    first_pair = torch.cumsum(pairs, 0) - pairs
+    to_mesh = start[pair_graph] + mesh + coll + torch.arange(pair_graph.numel(), device=dev) - first_pair[pair_graph]
+    dest = torch.cat([
+        (start.unsqueeze(1) + torch.arange(mesh, device=dev)).reshape(-1),
+        (start.unsqueeze(1) + mesh + torch.arange(coll, device=dev)).reshape(-1),
+        to_mesh,
+        to_mesh + pairs[pair_graph],
+    ])
+    return (
+        torch.empty_like(edge_index).index_copy_(1, dest, edge_index),
+        torch.empty_like(edge_features).index_copy_(0, dest, edge_features),
+    )
 
 
 class BatchGraphBuilder:
@@ -344,6 +467,7 @@ class BatchGraphBuilder:
         mesh_now: torch.Tensor,
         collider_now: torch.Tensor | None = None,
         collider_vel: torch.Tensor | None = None,
+        graph_major: bool = False,
     ) -> Graph:
         """Batched :class:`Graph` of ``B`` states: graph ``b`` holds nodes ``b·(N+M) .. (b+1)·(N+M) − 1``.
 
@@ -351,6 +475,9 @@ class BatchGraphBuilder:
             mesh_rest: ``[B, N, D]`` rest (frame-0) mesh positions (mesh-space features).
             mesh_now: ``[B, N, D]`` current mesh positions (world-space features, radius edges).
             collider_now, collider_vel: ``[B, M, D]`` kinematic positions and velocity feature.
+            graph_major: order the edges graph by graph (each graph's mesh, collider, to_mesh, from_mesh
+                edges), the order of :func:`batch_graphs` over per-graph :func:`build_graph` s, instead of
+                family by family over the whole batch.
         """
         spec = self.spec
         if mesh_now.ndim != 3 or mesh_rest.shape != mesh_now.shape or mesh_now.shape[2] != spec.dim:
@@ -401,10 +528,13 @@ class BatchGraphBuilder:
             vel = torch.cat([vel, collider_vel.to(dt)], 1)
         onehot = torch.nn.functional.one_hot(node_type, len(spec.node_types)).to(dt)
         node_features = torch.cat([onehot, vel], 2) if spec.has_collider else onehot
+        edge_index, edge_features = torch.cat(index, 1), torch.cat(feats, 0)
+        if graph_major and spec.has_collider and b > 1:
+            edge_index, edge_features = _graph_major(edge_index, edge_features, b, src.numel(), cs.numel(), gi)
         return Graph(
             node_features=node_features.reshape(b * per, -1),
-            edge_index=torch.cat(index, 1),
-            edge_features=torch.cat(feats, 0),
+            edge_index=edge_index,
+            edge_features=edge_features,
             node_type=node_type.reshape(-1),
             node_ptr=torch.arange(b + 1, device=dev) * per,
             num_mesh_nodes=torch.full((b,), n, dtype=torch.long, device=dev),

@@ -1,37 +1,57 @@
 """Task sets larger than memory: trajectories read from HDF5 on demand, an LRU cache bounded in MB (SPEC §2).
 
 :class:`LazyTaskSet` is a :class:`~ltsgns_pyro.tasks.TaskSet` whose trajectories stay in the file: a batch
-reads the trajectories it needs (whole chunked datasets, ``ltsgns_pyro.data.hdf5``), decodes and normalises
-them exactly as the eager reader does, and builds its anchor graphs with the same builder, so every batch
-equals the eager task set's batch bit for bit. ``cache_mb`` megabytes are split between three
-:class:`~ltsgns_pyro.data.lru.ByteLRU` s: the small per-trajectory parts (topology, material, parameters:
-1/8; while cached, a re-read fetches only the positions), decoded trajectories with their position tensors,
-and built graphs (``graph_share``, default 1/4: within an epoch each anchor graph is used once, so graphs
-pay off only when they all fit, while a trajectory serves ~30 tasks). Memory use is the cache bound plus
-one batch, whatever the size of the data set. Each process (``DataLoader`` worker) opens
-the file itself and keeps its own cache.
+reads the trajectories it needs, decodes and normalises them exactly as the eager reader does, and builds
+its anchor graphs with the same vectorised builder, so every batch equals the eager task set's batch bit
+for bit. ``cache_mb`` megabytes are split between three :class:`~ltsgns_pyro.data.lru.ByteLRU` s:
+
+* ``static`` (1/8): the small per-trajectory part (material, seed, parameters, where the positions lie in
+  the file). Topology arrays (faces, edges, collider faces, prescribed mask) equal to an earlier
+  trajectory's are stored once per file (a plate file has one topology), so an entry is a few hundred
+  bytes. While it is cached a re-read fetches only the two position datasets with plain ``os.pread`` s at
+  their byte offsets (uncompressed chunks, :func:`~ltsgns_pyro.data.hdf5.raw_layout`; h5py otherwise).
+* ``graphs`` (``graph_share``, default 1/4): built anchor graphs keyed by ``(trajectory, anchor)``, kept only
+  when all the set's anchor graphs fit in the share. Tasks come in random order and each anchor graph is
+  used once per epoch, so a partly cached graph set hits rarely while a cached trajectory serves every
+  task of that trajectory; when they do not fit, the share goes to the trajectories.
+* ``trajectories`` (the rest): decoded trajectories (normalised float64 positions).
+
+Memory use is the cache bound plus one batch, whatever the size of the data set (and the file's list of
+trajectory group names). Each process (``DataLoader`` worker) opens the file itself and keeps
+its own cache.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import h5py
 import numpy as np
 import torch
 
-from ltsgns_pyro.data.hdf5 import DatasetError, TrajectoryFile
-from ltsgns_pyro.data.lru import ByteLRU
+from ltsgns_pyro.data.hdf5 import DatasetError, RawLayout, TrajectoryFile
+from ltsgns_pyro.data.lru import ByteLRU, nbytes
 from ltsgns_pyro.families import family
-from ltsgns_pyro.graph import AnchorGraphBuilder, Graph
+from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, split_graphs
 from ltsgns_pyro.scenes.trajectory import Trajectory
-from ltsgns_pyro.tasks import TaskSet
+from ltsgns_pyro.tasks import TOPOLOGY_FIELDS, TaskSet, share_topology
 
 MB = 1 << 20
-STATIC_SHARE = 1 / 8  # part of the cache bound for the per-trajectory parts (topology, material, parameters)
+STATIC_SHARE = 1 / 8  # part of the cache bound for the per-trajectory parts (material, parameters, layout)
+RECORD_BYTES = 512  # counted per static entry for its Python objects (scalars, parameter dict, layout)
+MAX_TOPOLOGIES = 8  # distinct topologies stored once per file; beyond, entries carry (and count) their own
+
+
+@dataclass(frozen=True)
+class _Record:
+    """The per-trajectory part kept in the ``static`` cache: the trajectory without positions (its topology
+    arrays shared with the file's topology table where equal) and where its positions lie in the file."""
+
+    traj: Trajectory
+    layouts: tuple[RawLayout, RawLayout] | None
 
 
 class _TrajectoryView(Sequence):
@@ -56,8 +76,9 @@ class LazyTaskSet(TaskSet):
 
     Args:
         source: path of a data file (``ltsgns generate``) or an open :class:`TrajectoryFile` (normalised).
-        cache_mb: bound of the caches of decoded trajectories and built graphs together, in MB (``0``: no cache).
-        graph_share: the part of ``cache_mb`` for built graphs (in ``[0, 1 - 1/8]``; module docstring).
+        cache_mb: bound of the three caches together, in MB (``0``: no cache).
+        graph_share: the part of ``cache_mb`` for built graphs (in ``[0, 1 - 1/8]``; used only when every
+            anchor graph of the set fits in it, else it goes to trajectories: module docstring).
         graphs, context, num_anchors, point_noise, num_points, dtype: as for :class:`TaskSet`.
 
     Opening reads one trajectory and the dataset shapes of the others (HDF5 metadata); a trajectory with
@@ -91,13 +112,16 @@ class LazyTaskSet(TaskSet):
             raise ValueError(f"LazyTaskSet.graph_share: must lie in [0, {1 - STATIC_SHARE}], got {graph_share}")
         self.cache_mb = float(cache_mb)
         limit = int(cache_mb * MB)
-        self.static_cache = ByteLRU(int(limit * STATIC_SHARE))
+        self.static_cache = ByteLRU(int(limit * STATIC_SHARE), size_of=self._record_bytes)
         self.graph_cache = ByteLRU(int(limit * graph_share))
         self.cache = ByteLRU(limit - self.static_cache.limit_bytes - self.graph_cache.limit_bytes)
+        self.keeps_graphs: bool | None = None  # decided at the first built batch (module docstring)
         self._h5: h5py.File | None = None
+        self._fd: int | None = None
         self._h5_pid: int | None = None
         kin = family(self.file.task).kinematic_name
         first = self.file.read(0, self._handle())
+        self._topologies: list[Trajectory] = [first]  # references whose topology arrays entries share
         want = {"mesh_pos": first.mesh_pos.shape, kin: first.collider_pos.shape}
         for i in range(1, len(self.file)):
             shapes = self.file.shapes(i, self._handle())
@@ -119,47 +143,91 @@ class LazyTaskSet(TaskSet):
 
     def _handle(self) -> h5py.File:
         """This process's open handle of the data file (reopened after a fork)."""
+        self._open()
+        return self._h5  # type: ignore[return-value]
+
+    def _descriptor(self) -> int:
+        """This process's file descriptor of the data file for plain reads (opened with the handle)."""
+        self._open()
+        return self._fd  # type: ignore[return-value]
+
+    def _open(self) -> None:
         if self._h5 is None or self._h5_pid != os.getpid():
             self._h5 = h5py.File(self.file.path, "r")
+            self._fd = os.open(self.file.path, os.O_RDONLY)
             self._h5_pid = os.getpid()
-        return self._h5
 
-    def _entry(self, traj: int) -> tuple[Trajectory, torch.Tensor]:
-        """Trajectory ``traj`` and its position tensor, through the cache.
+    def _share(self, tr: Trajectory) -> Trajectory:
+        """``tr`` with topology arrays shared with the file's topology table (module docstring)."""
+        for ref in self._topologies:
+            shared = share_topology(tr, ref)
+            if all(getattr(shared, f) is getattr(ref, f) for f in TOPOLOGY_FIELDS):
+                return shared
+        if len(self._topologies) < MAX_TOPOLOGIES:
+            self._topologies.append(tr)
+        return tr
 
-        The first read of a trajectory reads and validates everything and caches its small per-trajectory
-        part (mesh topology, material, seed, parameters) as a separate entry; while that entry is cached, a
-        re-read fetches only the two position datasets (several times faster).
+    def _record_bytes(self, record: _Record) -> int:
+        """Size of a static entry: its arrays not stored in the topology table, plus :data:`RECORD_BYTES`."""
+        refs = {id(getattr(ref, f)) for ref in self._topologies for f in TOPOLOGY_FIELDS}
+        own = [getattr(record.traj, f) for f in TOPOLOGY_FIELDS if id(getattr(record.traj, f)) not in refs]
+        return RECORD_BYTES + nbytes(own)
+
+    def _entry(self, traj: int) -> Trajectory:
+        """Trajectory ``traj`` through the cache.
+
+        The first read of a trajectory reads and validates everything and caches its per-trajectory part
+        (:class:`_Record`); while that entry is cached, a re-read fetches only the two position datasets
+        (plain reads at their byte offsets where the layout allows).
         """
 
-        def load() -> tuple[Trajectory, torch.Tensor]:
-            static = self.static_cache.get(traj)
-            if static is None:
-                tr = self.file.read(traj, self._handle())
+        def load() -> Trajectory:
+            record = self.static_cache.get(traj)
+            if record is None:
+                tr = self._share(self.file.read(traj, self._handle()))
+                layouts = self.file.position_layouts(traj, self._handle())
                 empty = np.empty((0, *tr.mesh_pos.shape[1:])), np.empty((0, *tr.collider_pos.shape[1:]))
-                self.static_cache.put(traj, replace(tr, mesh_pos=empty[0], collider_pos=empty[1]))
-            else:
+                self.static_cache.put(traj, _Record(replace(tr, mesh_pos=empty[0], collider_pos=empty[1]), layouts))
+                return tr
+            if record.layouts is None:
                 mesh, kinematic = self.file.read_positions(traj, self._handle())
-                tr = replace(static, mesh_pos=mesh, collider_pos=kinematic)
-                try:
-                    tr.validate()
-                except ValueError as e:
-                    raise DatasetError(f"{self.file.path}: trajectory {traj}: {e}") from e
-            return tr, torch.as_tensor(tr.mesh_pos, dtype=self.dtype)
+            else:
+                mesh, kinematic = self.file.read_positions_raw(self._descriptor(), record.layouts)
+            if not (np.isfinite(mesh).all() and np.isfinite(kinematic).all()):
+                raise DatasetError(f"{self.file.path}: trajectory {traj}: positions contain NaN or Inf")
+            return replace(record.traj, mesh_pos=mesh, collider_pos=kinematic)
 
         return self.cache.get_or_make(traj, load)
 
     def _trajectory(self, traj: int) -> Trajectory:
-        return self._entry(traj)[0]
-
-    def _positions(self, traj: int) -> torch.Tensor:
-        return self._entry(traj)[1]
+        return self._entry(traj)
 
     def graph(self, traj: int, anchor: int) -> Graph:
-        """The anchor graph of trajectory ``traj`` at frame ``anchor`` (through the cache)."""
+        """The anchor graph of trajectory ``traj`` at frame ``anchor`` (through the graph cache)."""
         return self.graph_cache.get_or_make(
             (traj, anchor), lambda: self.graphs(self._trajectory(traj), anchor, self.dtype)
         )
+
+    def _cached_graph(self, key: tuple[int, int]) -> Graph | None:
+        if self.keeps_graphs is False or self.graph_cache.limit_bytes == 0:
+            return None
+        return self.graph_cache.get(key)
+
+    def _store_graphs(self, keys, built: Graph) -> list[Graph] | None:
+        """Cache the built graphs if the set's graphs all fit in the graph share; decided at the first call
+        from the built graphs' size: if not, the share goes to the trajectory cache (module docstring)."""
+        if self.keeps_graphs is None:
+            per_graph = nbytes(built) / built.num_graphs
+            self.keeps_graphs = per_graph * self.num_train_tasks <= self.graph_cache.limit_bytes
+            if not self.keeps_graphs:
+                self.cache.limit_bytes += self.graph_cache.limit_bytes
+                self.graph_cache.limit_bytes = 0
+        if not self.keeps_graphs:
+            return None
+        pieces = split_graphs(built, copy=True)  # one tensor per graph: evicting one frees its bytes
+        for key, g in zip(keys, pieces, strict=True):
+            self.graph_cache.put(key, g)
+        return pieces
 
     @property
     def caches(self) -> dict[str, ByteLRU]:
@@ -173,15 +241,16 @@ class LazyTaskSet(TaskSet):
         return {k: sum(i[k] for i in infos) for k in infos[0]}
 
     def close(self) -> None:
-        """Close this process's file handle (reopened on the next read)."""
+        """Close this process's file handle and descriptor (reopened on the next read)."""
         if self._h5 is not None and self._h5_pid == os.getpid():
             self._h5.close()
-        self._h5 = None
+            os.close(self._fd)  # type: ignore[arg-type]
+        self._h5, self._fd = None, None
 
     def __getstate__(self) -> dict:
         """Pickled without the file handle and with an empty cache (a worker process reads for itself)."""
         state = dict(self.__dict__)
-        state["_h5"], state["_h5_pid"] = None, None
+        state["_h5"], state["_fd"], state["_h5_pid"] = None, None, None
         for name in ("cache", "static_cache", "graph_cache"):
             state[name] = ByteLRU(getattr(self, name).limit_bytes)
         del state["family"]  # the registry entry (holds a mappingproxy); looked up again on unpickling
@@ -189,4 +258,5 @@ class LazyTaskSet(TaskSet):
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.static_cache._size_of = self._record_bytes
         self.family = family(self.task)

@@ -40,13 +40,28 @@ import torch
 from ltsgns_pyro.data.hdf5 import TrajectoryFile
 from ltsgns_pyro.data.pointcloud import boundary_edges, sample_point_cloud
 from ltsgns_pyro.families import TaskFamily, family
-from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, batch_graphs
+from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, batch_graphs, split_graphs
 from ltsgns_pyro.scenes.trajectory import Trajectory
 from ltsgns_pyro.seeding import Stream, stream_seed
 
 TEST_CONTEXT_SIZES = (1, 5, 10, 20, 30)
 ID_SPACES = ("train", "test")
 
+
+
+TOPOLOGY_FIELDS = ("faces", "edges", "collider_faces", "prescribed")
+
+
+def share_topology(tr: Trajectory, ref: Trajectory) -> Trajectory:
+    """``tr`` with its topology arrays (faces, edges, collider faces, prescribed mask) replaced by ``ref``'s
+    where they are equal: one copy per task set, and the batched graph builder recognises a shared mesh by
+    identity (:meth:`AnchorGraphBuilder.batch_at`)."""
+    same = {}
+    for name in TOPOLOGY_FIELDS:
+        a, b = getattr(tr, name), getattr(ref, name)
+        if a is not b and a is not None and b is not None and a.dtype == b.dtype and np.array_equal(a, b):
+            same[name] = b
+    return replace(tr, **same) if same else tr
 
 
 def batch_size_for(context_size: int, batch_cost: float) -> int:
@@ -231,9 +246,9 @@ class TaskSet:
                 raise ValueError(f"TaskSet: trajectory {i} is a {tr.task!r} trajectory, trajectory 0 {first.task!r}")
             if not np.isfinite(tr.mesh_pos).all():
                 raise ValueError(f"TaskSet: trajectory {i} has NaN or Inf positions")
+        self.trajectories = [share_topology(tr, first) for tr in self.trajectories]
         self._configure(first, graphs, num_anchors, point_noise, num_points, dtype)
         self._graphs: dict[tuple[int, int], Graph] = {}
-        self._pos = [torch.as_tensor(tr.mesh_pos, dtype=dtype) for tr in self.trajectories]
 
     def _configure(
         self,
@@ -266,8 +281,8 @@ class TaskSet:
         return self.trajectories[traj]
 
     def _positions(self, traj: int) -> torch.Tensor:
-        """``[T+1, N, D]`` mesh positions of trajectory ``traj`` as a tensor of ``dtype``."""
-        return self._pos[traj]
+        """``[T+1, N, D]`` mesh positions of trajectory ``traj`` as a tensor of ``dtype`` (made on each call)."""
+        return torch.as_tensor(self._trajectory(traj).mesh_pos, dtype=self.dtype)
 
     def __len__(self) -> int:
         return len(self.trajectories)
@@ -308,6 +323,64 @@ class TaskSet:
             self._graphs[key] = self.graphs(self._trajectory(traj), anchor, self.dtype)
         return self._graphs[key]
 
+    def _batch_graph(self, trajs: Sequence[Trajectory], traj_index: Sequence[int], anchors: Sequence[int]) -> Graph:
+        """The batch's anchor graphs, equal bit for bit to ``batch_graphs([self.graph(i, a) ...])``.
+
+        Cached graphs are concatenated; the missing ones are built together in one vectorised pass
+        (:meth:`AnchorGraphBuilder.batch_at`, about 10x cheaper than building them one by one) and, where this
+        task set keeps graphs (:meth:`_store_graphs`), split and cached. A batch never shares memory with the
+        cache.
+        """
+        if not isinstance(self.graphs, AnchorGraphBuilder):
+            return batch_graphs([self.graph(i, a) for i, a in zip(traj_index, anchors, strict=True)])
+        keys = list(zip(traj_index, anchors, strict=True))
+        got = [self._cached_graph(k) for k in keys]
+        miss = [b for b, g in enumerate(got) if g is None]
+        if not miss:
+            return batch_graphs(got)
+        built = self.graphs.batch_at([trajs[b] for b in miss], [anchors[b] for b in miss], self.dtype)
+        pieces = self._store_graphs([keys[b] for b in miss], built)
+        if len(miss) == len(keys):
+            return built
+        if pieces is None:
+            pieces = split_graphs(built, copy=False)
+        for b, g in zip(miss, pieces, strict=True):
+            got[b] = g
+        return batch_graphs(got)
+
+    def _cached_graph(self, key: tuple[int, int]) -> Graph | None:
+        """The cached anchor graph of ``key = (traj, anchor)``, or None."""
+        return self._graphs.get(key)
+
+    def _store_graphs(self, keys: Sequence[tuple[int, int]], built: Graph) -> list[Graph] | None:
+        """Cache the graphs of ``built`` (one per key; the eager set keeps every graph): the cached pieces."""
+        pieces = split_graphs(built, copy=False)  # views into one copy: the returned batch stays separate
+        self._graphs.update(zip(keys, pieces, strict=True))
+        return pieces
+
+    def _check_tasks(self, traj_index: np.ndarray, anchors: np.ndarray, ctx: np.ndarray) -> None:
+        """``make_batch``'s argument checks, vectorised; the error names the first offending task."""
+        if len(anchors) != len(traj_index):
+            raise ValueError(f"make_batch: {len(traj_index)} trajectory indices but {len(anchors)} anchors")
+        bad = np.flatnonzero((traj_index < 0) | (traj_index >= len(self)))
+        if bad.size:
+            raise ValueError(f"make_batch: trajectory index {traj_index[bad[0]]} outside [0, {len(self)})")
+        bad = np.flatnonzero((anchors < 0) | (anchors > self.num_steps))
+        if bad.size:
+            raise ValueError(f"make_batch: anchor {anchors[bad[0]]} outside the trajectory [0, {self.num_steps}]")
+        if not ctx.shape[1]:
+            return
+        bad = np.flatnonzero((ctx.min(1) <= anchors) | (ctx.max(1) > self.num_steps))
+        if bad.size:
+            b = bad[0]
+            raise ValueError(
+                f"make_batch: context frames {ctx[b].tolist()} of task {b} must lie in the anchor's future "
+                f"({anchors[b]}, {self.num_steps}]"
+            )
+        bad = np.flatnonzero((np.diff(np.sort(ctx, axis=1), axis=1) == 0).any(1))
+        if bad.size:
+            raise ValueError(f"make_batch: context frames of task {bad[0]} repeat: {ctx[bad[0]].tolist()}")
+
     def _clouds(self, traj: int, steps: np.ndarray, seed: int, epoch: int) -> torch.Tensor:
         tr = self._trajectory(traj)
         out = []
@@ -346,25 +419,18 @@ class TaskSet:
         traj_index = [int(i) for i in traj_index]
         anchors = [int(a) for a in anchors]
         ctx = np.asarray(context_steps, dtype=np.int64).reshape(len(traj_index), -1)
-        for b, (i, a) in enumerate(zip(traj_index, anchors, strict=True)):
-            if not 0 <= i < len(self):
-                raise ValueError(f"make_batch: trajectory index {i} outside [0, {len(self)})")
-            if not 0 <= a <= self.num_steps:
-                raise ValueError(f"make_batch: anchor {a} outside the trajectory [0, {self.num_steps}]")
-            if ctx.shape[1] and (ctx[b].min() <= a or ctx[b].max() > self.num_steps):
-                raise ValueError(
-                    f"make_batch: context frames {ctx[b].tolist()} of task {b} must lie in the anchor's future "
-                    f"({a}, {self.num_steps}]"
-                )
-            if len(np.unique(ctx[b])) != ctx.shape[1]:
-                raise ValueError(f"make_batch: context frames of task {b} repeat: {ctx[b].tolist()}")
+        self._check_tasks(np.asarray(traj_index, dtype=np.int64), np.asarray(anchors, dtype=np.int64), ctx)
         ids = self.task_ids(traj_index, anchors, id_space)
         ti = torch.as_tensor(traj_index, dtype=torch.long)
         a_t = torch.as_tensor(anchors, dtype=torch.long)
         c_t = torch.as_tensor(ctx)
-        pos = torch.stack([self._positions(i) for i in traj_index])  # [B, T+1, N, D]
-        anchor_pos = pos[torch.arange(len(ti)), a_t]
-        context_pos = pos[torch.arange(len(ti)).unsqueeze(1), c_t] if self.context == "mesh" else None
+        trajs = [self._trajectory(i) for i in traj_index]
+        # only the frames the batch needs, gathered in float64 and cast like torch.as_tensor(mesh_pos, dtype)
+        frames = lambda sel: torch.from_numpy(  # noqa: E731
+            np.stack([tr.mesh_pos[k] for tr, k in zip(trajs, sel, strict=True)])
+        ).to(self.dtype)
+        anchor_pos = frames(anchors)
+        context_pos = frames(list(ctx)) if self.context == "mesh" else None
         clouds = mask = None
         if self.context == "pointcloud":
             clouds = torch.stack([self._clouds(i, ctx[b], seed, epoch) for b, i in enumerate(traj_index)])
@@ -372,9 +438,9 @@ class TaskSet:
         target_pos = tgt = None
         if target_steps is not None:
             tgt = torch.as_tensor(list(target_steps), dtype=torch.long)
-            target_pos = pos[:, tgt]
+            target_pos = frames([tgt.numpy()] * len(trajs))
         return TaskBatch(
-            graph=batch_graphs([self.graph(i, a) for i, a in zip(traj_index, anchors, strict=True)]),
+            graph=self._batch_graph(trajs, traj_index, anchors),
             anchor_pos=anchor_pos,
             anchor_steps=a_t,
             context_steps=c_t,

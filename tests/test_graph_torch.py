@@ -3,6 +3,8 @@ independent brute-force reference per graph, also on moved positions."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -108,3 +110,35 @@ def test_builder_errors_name_the_problem():
         builder(x, x)
     with pytest.raises(ValueError, match="collider positions/velocity must be"):
         builder(x, x, c[:1], c[:1])
+
+
+def test_radius_pairs_order_ties_by_mesh_index():
+    """Equal distances (a kinematic node midway between mesh nodes) come in mesh-index order, the rest by distance."""
+    mesh = torch.tensor([[[1.0, 0.0], [-1.0, 0.0], [0.0, 0.5], [0.0, -1.0], [0.0, 3.0]]], dtype=torch.float64)
+    coll = torch.zeros(1, 1, 2, dtype=torch.float64)
+    gi, ci, mi = radius_pairs(coll, mesh, radius=2.0, max_neighbors=100)
+    assert mi.tolist() == [2, 0, 1, 3] and gi.tolist() == ci.tolist() == [0, 0, 0, 0]
+    assert radius_pairs(coll, mesh, radius=2.0, max_neighbors=2)[2].tolist() == [2, 0]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_batch_at_equals_batch_graphs_of_single_builds(dtype):
+    """AnchorGraphBuilder.batch_at (one vectorised pass, graph-major edges) == batch_graphs of per-graph builds."""
+    from ltsgns_pyro.graph import AnchorGraphBuilder, batch_graphs
+
+    trajs = [fake_plate(s, steps=12) for s in range(4)]
+    trajs = [trajs[0]] + [dataclasses.replace(t, edges=trajs[0].edges.copy()) for t in trajs[1:]]  # equal, not same
+    builder = AnchorGraphBuilder(GraphSpec(dim=2, radius=0.3))
+    anchors = [0, 5, 12, 7]
+    got = builder.batch_at(trajs, anchors, dtype)
+    want = batch_graphs([builder(t, a, dtype) for t, a in zip(trajs, anchors, strict=True)])
+    for name in ("node_features", "edge_index", "edge_features", "node_type", "node_ptr", "num_mesh_nodes"):
+        a, b = getattr(got, name), getattr(want, name)
+        assert a.dtype == b.dtype and torch.equal(a, b), name
+    assert int((want.edge_features[:, 2] == 1).sum()) > 0  # radius edges present
+    other = dataclasses.replace(trajs[1], edges=trajs[1].edges[:-1])  # another topology: graph by graph
+    mixed = builder.batch_at([trajs[0], other], [3, 3], dtype)
+    ref = batch_graphs([builder(trajs[0], 3, dtype), builder(other, 3, dtype)])
+    assert torch.equal(mixed.edge_index, ref.edge_index) and torch.equal(mixed.edge_features, ref.edge_features)
+    with pytest.raises(ValueError, match="anchors"):
+        builder.batch_at(trajs[:1], [13])

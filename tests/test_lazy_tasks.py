@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import h5py
 import numpy as np
@@ -10,9 +11,10 @@ import pytest
 import torch
 
 from ltsgns_pyro.data.generate import generate_dataset
-from ltsgns_pyro.data.hdf5 import CHUNK_BYTES, TrajectoryFile, chunk_shape
+from ltsgns_pyro.data.hdf5 import CHUNK_BYTES, TrajectoryFile, chunk_shape, raw_layout, read_raw
 from ltsgns_pyro.data.lru import ByteLRU, nbytes
-from ltsgns_pyro.lazy_tasks import LazyTaskSet
+from ltsgns_pyro.graph import batch_graphs, split_graphs
+from ltsgns_pyro.lazy_tasks import RECORD_BYTES, LazyTaskSet
 from ltsgns_pyro.loader import test_loader as make_test_loader
 from ltsgns_pyro.loader import train_loader
 from ltsgns_pyro.tasks import TaskSet
@@ -72,14 +74,60 @@ def test_cache_bound_is_respected_and_evicts(data):
     info = lazy.cache_info()
     assert info["limit_bytes"] == int(0.25 * 2**20) and 0 < info["peak_bytes"] <= info["limit_bytes"]
     assert info["evictions"] > 0 and info["hits"] > 0
-    # a trajectory entry is its arrays plus the float32 positions
+    # a trajectory entry is its arrays (positions; the topology is shared with the file's first trajectory)
     tr = lazy.trajectories[0]
-    assert nbytes((tr, torch.as_tensor(tr.mesh_pos, dtype=torch.float32))) == nbytes(tr) + tr.mesh_pos.size * 4
+    assert lazy.cache.get(0) is tr or 0 not in lazy.cache
+    # a static entry: the topology is stored once per file, an entry counts only its own small part
+    record = lazy.static_cache.get(3)
+    assert record.traj.edges is lazy._topologies[0].edges and record.traj.faces is lazy._topologies[0].faces
+    assert lazy.static_cache._size_of(record) == RECORD_BYTES < nbytes(record.traj)
     # the eager set's graph cache grows with the data; a big lazy cache holds everything once
     big = LazyTaskSet(data["train"], cache_mb=64, num_anchors=10)
     list(big.train_batches(0))
     assert big.cache_info()["evictions"] == 0 and big.cache_info()["entries"] == 2 * 4 + 4 * 10  # traj, static, graphs
-    assert len(big.graph_cache) == 40 and len(big.static_cache) == 4
+    assert len(big.graph_cache) == 40 and len(big.static_cache) == 4 and big.keeps_graphs
+
+
+def test_graph_cache_hits_equal_fresh_graphs_and_respect_the_bound(data):
+    eager = TaskSet(TrajectoryFile(data["train"]), num_anchors=10)
+    big = LazyTaskSet(data["train"], cache_mb=64, num_anchors=10)
+    list(big.train_batches(0, seed=5))  # epoch 0 builds every graph and keeps them (they all fit)
+    hits, batches = big.graph_cache.hits, 0
+    for a, b in zip(eager.train_batches(1, seed=5), big.train_batches(1, seed=5), strict=True):
+        batches += 1
+        assert_same(a, b)
+        # a cached graph equals the one built alone, bit for bit, and no batch shares memory with the cache
+        g = big.graph_cache.get((int(b.traj_index[0]), int(b.anchor_steps[0])))
+        assert_same(g, eager.graphs(eager.trajectories[int(b.traj_index[0])], int(b.anchor_steps[0])))
+        assert g.edge_features.untyped_storage().data_ptr() != b.graph.edge_features.untyped_storage().data_ptr()
+    assert big.graph_cache.hits - hits == big.num_train_tasks + batches  # epoch 1 found every graph (+ the checks)
+    # a graph share smaller than the set's graphs: cached one by one through graph(), evicted within the bound
+    small = LazyTaskSet(data["train"], cache_mb=0.8, graph_share=0.5, num_anchors=10)
+    one = nbytes(small.graph(0, 0))
+    for traj in range(4):
+        for anchor in range(10):
+            g = small.graph(traj, anchor)
+            assert_same(g, eager.graph(traj, anchor))
+            assert small.graph_cache.bytes <= small.graph_cache.limit_bytes
+    assert small.graph_cache.evictions > 0 and 0 < len(small.graph_cache) * one < 1.2 * small.graph_cache.limit_bytes
+    assert_same(small.graph(3, 9), eager.graph(3, 9))  # a hit returns the same graph
+    # in batches they do not all fit: graphs are not kept and their share goes to the trajectories
+    limits = small.cache.limit_bytes + small.graph_cache.limit_bytes
+    for a, b in zip(eager.train_batches(0), small.train_batches(0), strict=True):
+        assert_same(a, b)
+    assert small.keeps_graphs is False and small.graph_cache.limit_bytes == 0 and small.cache.limit_bytes == limits
+
+
+def test_split_graphs_inverts_batch_graphs(data):
+    eager = TaskSet(TrajectoryFile(data["train"]), num_anchors=10)
+    graphs = [eager.graph(t, a) for t, a in ((0, 3), (2, 0), (1, 9))]
+    batch = batch_graphs(graphs)
+    for copy in (True, False):
+        parts = split_graphs(batch, copy=copy)
+        for got, want in zip(parts, graphs, strict=True):
+            assert_same(got, want)
+        assert_same(batch_graphs(parts), batch)
+        assert parts[0].edge_features.untyped_storage().data_ptr() != batch.edge_features.untyped_storage().data_ptr()
 
 
 def test_reread_of_positions_only_equals_full_read(data, monkeypatch):
@@ -91,7 +139,37 @@ def test_reread_of_positions_only_equals_full_read(data, monkeypatch):
     monkeypatch.setattr(lazy.file, "read", lambda *a: pytest.fail("a full read although the static part is cached"))
     assert_same(lazy.trajectories[1], eager.trajectories[1])
     assert_same(lazy._positions(1), eager._positions(1))
-    assert lazy.static_cache.get(1).mesh_pos.nbytes == 0
+    assert lazy.static_cache.get(1).traj.mesh_pos.nbytes == 0
+    # the re-read used plain reads at the datasets' byte offsets, not h5py
+    assert lazy.static_cache.get(1).layouts is not None
+    lazy.cache.discard(1)
+    monkeypatch.setattr(lazy.file, "read_positions", lambda *a: pytest.fail("an h5py read where pread suffices"))
+    assert_same(lazy.trajectories[1], eager.trajectories[1])
+
+
+def test_raw_reads_equal_h5py_reads_for_every_layout(tmp_path):
+    """Contiguous, one chunk, several chunks with a partial last one: pread gives dset[()]; compressed: None."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(23, 5, 3))
+    path = tmp_path / "raw.h5"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("contiguous", data=a)
+        f.create_dataset("one_chunk", data=a, chunks=a.shape)
+        f.create_dataset("chunks", data=a, chunks=(4, 5, 3))  # 6 chunks, the last holds 3 of 4 rows
+        f.create_dataset("gzip", data=a, chunks=(4, 5, 3), compression="gzip")
+        f.create_dataset("split_rows", data=a, chunks=(4, 5, 1))
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        with h5py.File(path, "r") as f:
+            for name in ("contiguous", "one_chunk", "chunks"):
+                layout = raw_layout(f[name])
+                assert layout is not None, name
+                got = read_raw(fd, layout)
+                assert got.dtype == a.dtype and np.array_equal(got, f[name][()]), name
+            assert len(raw_layout(f["chunks"]).pieces) == 6
+            assert raw_layout(f["gzip"]) is None and raw_layout(f["split_rows"]) is None
+    finally:
+        os.close(fd)
 
 
 def test_byte_lru_evicts_least_recently_used():

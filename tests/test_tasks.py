@@ -35,7 +35,7 @@ def test_training_epoch_covers_every_task_once_with_valid_context():
         for row in b.context_steps:
             assert len(set(row.tolist())) == c
         torch.testing.assert_close(b.context_times, (b.context_steps - anchors).float() / ts.num_steps)
-        expected = torch.stack([ts._pos[int(i)][s] for i, s in zip(b.traj_index, b.context_steps, strict=True)])
+        expected = torch.stack([ts._positions(int(i))[s] for i, s in zip(b.traj_index, b.context_steps, strict=True)])
         torch.testing.assert_close(b.context_pos, expected)
         assert b.graph.num_graphs == b.num_tasks
         assert ((b.task_ids // ts.num_anchors) == b.traj_index).all()

@@ -172,6 +172,54 @@ def write_trajectories(
     return path
 
 
+@dataclass(frozen=True)
+class RawLayout:
+    """Where the bytes of an uncompressed dataset lie in its file: ``pieces`` of ``(file offset, bytes,
+    first row, rows)`` along axis 0 (one for a contiguous dataset, one per chunk for a dataset chunked
+    along its frames, :func:`chunk_shape`), so a reader can fetch it with plain ``os.pread`` s."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    pieces: tuple[tuple[int, int, int, int], ...]
+
+
+def raw_layout(dset: h5py.Dataset) -> RawLayout | None:
+    """The :class:`RawLayout` of ``dset``, or None where plain reads cannot decode it (filters/compression,
+    non-native byte order, chunks that split a row, chunks not yet written, a non-numeric dtype)."""
+    dt = dset.dtype
+    if dt.kind not in "fiub" or not dt.isnative or dset.size == 0 or dset.ndim == 0:
+        return None
+    row = dt.itemsize * int(np.prod(dset.shape[1:], dtype=np.int64))
+    if dset.chunks is None:
+        offset = dset.id.get_offset()
+        return None if offset is None else RawLayout(dset.shape, dt, ((offset, row * dset.shape[0], 0, dset.shape[0]),))
+    if dset.id.get_create_plist().get_nfilters() or tuple(dset.chunks[1:]) != tuple(dset.shape[1:]):
+        return None
+    rows = dset.chunks[0]
+    pieces = []
+    for k in range(dset.id.get_num_chunks()):
+        info = dset.id.get_chunk_info(k)
+        if info.byte_offset is None or info.filter_mask or info.size != rows * row:
+            return None
+        first = int(info.chunk_offset[0])
+        pieces.append((int(info.byte_offset), int(info.size), first, min(rows, dset.shape[0] - first)))
+    if sum(p[3] for p in pieces) != dset.shape[0]:
+        return None  # a chunk was never written (fill value): leave it to HDF5
+    return RawLayout(dset.shape, dt, tuple(sorted(pieces, key=lambda p: p[2])))
+
+
+def read_raw(fd: int, layout: RawLayout) -> np.ndarray:
+    """The dataset described by ``layout``, read from the open file descriptor ``fd`` (equals ``dset[()]``)."""
+    out = np.empty(layout.shape, layout.dtype)
+    flat = out.reshape(layout.shape[0], -1)
+    for offset, size, first, rows in layout.pieces:
+        data = os.pread(fd, size, offset)
+        if len(data) != size:
+            raise DatasetError(f"short read at byte {offset} ({len(data)} of {size} bytes): the file was truncated")
+        flat[first : first + rows] = np.frombuffer(data, layout.dtype).reshape(-1, flat.shape[1])[:rows]
+    return out
+
+
 class TrajectoryFile:
     """Reader of one task/split file; returns typed :class:`Trajectory` objects (normalised by default).
 
@@ -249,6 +297,21 @@ class TrajectoryFile:
             f = handle if handle is not None else stack.enter_context(h5py.File(self.path, "r"))
             g = f[self._names[index]]
             mesh, kinematic = g["mesh_pos"][()], g[kin][()]
+        if self.normalized:
+            return self.normalization.apply(mesh), self.normalization.apply(kinematic)
+        return mesh, kinematic
+
+    def position_layouts(self, index: int, handle: h5py.File) -> tuple[RawLayout, RawLayout] | None:
+        """The :class:`RawLayout` s of the mesh and kinematic positions of trajectory ``index``, or None where
+        either cannot be read with plain reads (then use :meth:`read_positions`)."""
+        g = handle[self._names[index]]
+        layouts = raw_layout(g["mesh_pos"]), raw_layout(g[family(self.task).kinematic_name])
+        return None if None in layouts else layouts  # type: ignore[return-value]
+
+    def read_positions_raw(self, fd: int, layouts: tuple[RawLayout, RawLayout]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`read_positions` through ``os.pread`` at known :meth:`position_layouts` (no HDF5 call):
+        the same arrays, normalised the same way, several times faster."""
+        mesh, kinematic = read_raw(fd, layouts[0]), read_raw(fd, layouts[1])
         if self.normalized:
             return self.normalization.apply(mesh), self.normalization.apply(kinematic)
         return mesh, kinematic
