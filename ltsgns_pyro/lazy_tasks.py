@@ -36,6 +36,7 @@ from ltsgns_pyro.data.hdf5 import DatasetError, RawLayout, TrajectoryFile
 from ltsgns_pyro.data.lru import ByteLRU, nbytes
 from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, split_graphs
+from ltsgns_pyro.graph_store import GraphStore
 from ltsgns_pyro.scenes.trajectory import Trajectory
 from ltsgns_pyro.tasks import TOPOLOGY_FIELDS, TaskSet, share_topology
 
@@ -79,6 +80,10 @@ class LazyTaskSet(TaskSet):
         cache_mb: bound of the three caches together, in MB (``0``: no cache).
         graph_share: the part of ``cache_mb`` for built graphs (in ``[0, 1 - 1/8]``; used only when every
             anchor graph of the set fits in it, else it goes to trajectories: module docstring).
+        graph_store: keep the built anchor graphs on disk (:class:`~ltsgns_pyro.graph_store.GraphStore`):
+            ``True`` next to the data file, a folder, or None (build them per batch). Built on opening if
+            missing or stale (one pass over the data); batches then read their graphs instead of building
+            them, and the graph share goes to the trajectories.
         graphs, context, num_anchors, point_noise, num_points, dtype: as for :class:`TaskSet`.
 
     Opening reads one trajectory and the dataset shapes of the others (HDF5 metadata); a trajectory with
@@ -97,6 +102,7 @@ class LazyTaskSet(TaskSet):
         point_noise: float = 0.0,
         num_points: int | None = None,
         dtype: torch.dtype = torch.float32,
+        graph_store: bool | str | os.PathLike | None = None,
     ) -> None:
         self.file = source if isinstance(source, TrajectoryFile) else TrajectoryFile(Path(source))
         if not self.file.normalized:
@@ -114,7 +120,9 @@ class LazyTaskSet(TaskSet):
         limit = int(cache_mb * MB)
         self.static_cache = ByteLRU(int(limit * STATIC_SHARE), size_of=self._record_bytes)
         self.graph_cache = ByteLRU(int(limit * graph_share))
-        self.cache = ByteLRU(limit - self.static_cache.limit_bytes - self.graph_cache.limit_bytes)
+        self.cache = ByteLRU(
+            limit - self.static_cache.limit_bytes - self.graph_cache.limit_bytes, size_of=self._trajectory_bytes
+        )
         self.keeps_graphs: bool | None = None  # decided at the first built batch (module docstring)
         self._h5: h5py.File | None = None
         self._fd: int | None = None
@@ -132,6 +140,19 @@ class LazyTaskSet(TaskSet):
                     f"trajectory 0 has {want['mesh_pos']}/{want[kin]}: one task family needs one mesh size and length"
                 )
         self._configure(first, graphs, num_anchors, point_noise, num_points, dtype)
+        self.store: GraphStore | None = None
+        if graph_store is not None and graph_store is not False:
+            if not isinstance(self.graphs, AnchorGraphBuilder):
+                raise ValueError("LazyTaskSet.graph_store: needs an AnchorGraphBuilder as graphs")
+            self.keeps_graphs = False
+            self.cache.limit_bytes += self.graph_cache.limit_bytes
+            self.graph_cache.limit_bytes = 0
+            anchors = list(range(self.num_anchors))
+            self.store = GraphStore(
+                self.file.path, self.graphs.spec, dtype, len(self), self.num_anchors,
+                lambda traj: self.graphs.batch_at([self._trajectory(traj)] * len(anchors), anchors, self.dtype),
+                folder=None if graph_store is True else graph_store,
+            )
 
     def __len__(self) -> int:
         return len(self.file)
@@ -169,9 +190,13 @@ class LazyTaskSet(TaskSet):
 
     def _record_bytes(self, record: _Record) -> int:
         """Size of a static entry: its arrays not stored in the topology table, plus :data:`RECORD_BYTES`."""
-        refs = {id(getattr(ref, f)) for ref in self._topologies for f in TOPOLOGY_FIELDS}
-        own = [getattr(record.traj, f) for f in TOPOLOGY_FIELDS if id(getattr(record.traj, f)) not in refs]
-        return RECORD_BYTES + nbytes(own)
+        return RECORD_BYTES + self._trajectory_bytes(record.traj)
+
+    def _trajectory_bytes(self, tr: Trajectory) -> int:
+        """Size of a trajectory entry: its positions and the topology arrays not shared with the table."""
+        shared = {id(getattr(ref, f)) for ref in self._topologies for f in TOPOLOGY_FIELDS}
+        own = [getattr(tr, f) for f in TOPOLOGY_FIELDS if id(getattr(tr, f)) not in shared]
+        return tr.mesh_pos.nbytes + tr.collider_pos.nbytes + nbytes(own)
 
     def _entry(self, traj: int) -> Trajectory:
         """Trajectory ``traj`` through the cache.
@@ -207,6 +232,12 @@ class LazyTaskSet(TaskSet):
         return self.graph_cache.get_or_make(
             (traj, anchor), lambda: self.graphs(self._trajectory(traj), anchor, self.dtype)
         )
+
+    def _batch_graph(self, trajs: Sequence[Trajectory], traj_index: Sequence[int], anchors: Sequence[int]) -> Graph:
+        """From the graph store where it holds the batch's graphs, else as :meth:`TaskSet._batch_graph`."""
+        if self.store is not None and self.store.covers(traj_index, anchors):
+            return self.store.batch(traj_index, anchors)
+        return super()._batch_graph(trajs, traj_index, anchors)
 
     def _cached_graph(self, key: tuple[int, int]) -> Graph | None:
         if self.keeps_graphs is False or self.graph_cache.limit_bytes == 0:
@@ -258,5 +289,5 @@ class LazyTaskSet(TaskSet):
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self.static_cache._size_of = self._record_bytes
+        self.static_cache._size_of, self.cache._size_of = self._record_bytes, self._trajectory_bytes
         self.family = family(self.task)

@@ -9,8 +9,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 _BELOW_MODELS = {
-    "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood",
-    "seeding",
+    "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "graph_store", "data", "viz", "families", "scenes",
+    "likelihood", "seeding",
 }
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
@@ -23,8 +23,9 @@ ALLOWED = {
     "likelihood": set(),
     "graph": {"families", "scenes"},
     "tasks": {"graph", "data", "families", "scenes", "seeding"},
-    "lazy_tasks": {"tasks", "graph", "data", "families", "scenes", "seeding"},
-    "loader": {"lazy_tasks", "tasks", "graph", "data", "families", "scenes", "seeding"},
+    "graph_store": {"graph", "families", "scenes"},
+    "lazy_tasks": {"tasks", "graph", "graph_store", "data", "families", "scenes", "seeding"},
+    "loader": {"lazy_tasks", "tasks", "graph", "graph_store", "data", "families", "scenes", "seeding"},
     "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
     "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
     "evaluate": {"baselines", *_BELOW_MODELS},

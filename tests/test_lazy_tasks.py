@@ -15,8 +15,8 @@ from ltsgns_pyro.data.hdf5 import CHUNK_BYTES, TrajectoryFile, chunk_shape, raw_
 from ltsgns_pyro.data.lru import ByteLRU, nbytes
 from ltsgns_pyro.graph import batch_graphs, split_graphs
 from ltsgns_pyro.lazy_tasks import RECORD_BYTES, LazyTaskSet
+from ltsgns_pyro.loader import BatchLoader, train_loader
 from ltsgns_pyro.loader import test_loader as make_test_loader
-from ltsgns_pyro.loader import train_loader
 from ltsgns_pyro.tasks import TaskSet
 
 
@@ -118,6 +118,30 @@ def test_graph_cache_hits_equal_fresh_graphs_and_respect_the_bound(data):
     assert small.keeps_graphs is False and small.graph_cache.limit_bytes == 0 and small.cache.limit_bytes == limits
 
 
+def test_graph_store_batches_equal_eager_and_a_stale_store_is_rebuilt(data, tmp_path):
+    eager = TaskSet(TrajectoryFile(data["train"]), num_anchors=10)
+    lazy = LazyTaskSet(data["train"], cache_mb=0.3, num_anchors=10, graph_store=tmp_path / "store")
+    assert lazy.store.built and lazy.store.index.shape == (40, 2) and lazy.graph_cache.limit_bytes == 0
+    for epoch in (0, 1):
+        for a, b in zip(eager.train_batches(epoch, seed=2), lazy.train_batches(epoch, seed=2), strict=True):
+            assert_same(a, b)
+    got = list(BatchLoader(lazy, num_workers=2, prefetch_factor=2).train(0, seed=2))  # workers read the store
+    for a, b in zip(eager.train_batches(0, seed=2), got, strict=True):
+        assert_same(a, b)
+    # the next opening finds the store; another spec or dtype gets its own; a rewritten data file a new one
+    assert not LazyTaskSet(data["train"], num_anchors=10, graph_store=tmp_path / "store").store.built
+    other = LazyTaskSet(data["train"], num_anchors=10, graph_store=tmp_path / "store", dtype=torch.float64)
+    assert other.store.built and other.store.path != lazy.store.path
+    want = TaskSet(TrajectoryFile(data["train"]), num_anchors=10, dtype=torch.float64)
+    assert_same(next(iter(want.train_batches(0))), next(iter(other.train_batches(0))))
+    copy = tmp_path / "copy.h5"
+    copy.write_bytes(data["train"].read_bytes())
+    first = LazyTaskSet(copy, num_anchors=10, graph_store=True).store
+    os.utime(copy, ns=(first.key["mtime_ns"] + 10**9, first.key["mtime_ns"] + 10**9))
+    second = LazyTaskSet(copy, num_anchors=10, graph_store=True).store
+    assert first.built and second.built and second.path != first.path and second.path.parent == tmp_path
+
+
 def test_split_graphs_inverts_batch_graphs(data):
     eager = TaskSet(TrajectoryFile(data["train"]), num_anchors=10)
     graphs = [eager.graph(t, a) for t, a in ((0, 3), (2, 0), (1, 9))]
@@ -198,6 +222,26 @@ def test_dataloader_order_and_content_independent_of_workers(data):
     ref = list(test.test_batches(10, batch_size=2))
     for a, b in zip(ref, make_test_loader(test, 10, batch_size=2, num_workers=2), strict=True):
         assert_same(a, b)
+
+
+def test_batch_loader_keeps_its_workers_across_epochs(data):
+    lazy = LazyTaskSet(data["train"], cache_mb=0.5, num_anchors=10)
+    eager = TaskSet(TrajectoryFile(data["train"]), num_anchors=10)
+    for workers in (0, 2):
+        loader = BatchLoader(lazy, num_workers=workers, prefetch_factor=2)
+        pids = []
+        for epoch in (0, 1):
+            got = list(loader.train(epoch, seed=4))
+            want = list(eager.train_batches(epoch, seed=4))
+            assert len(got) == len(want)
+            for a, b in zip(want, got, strict=True):
+                assert_same(a, b, f"workers={workers} epoch={epoch}")
+            if workers:
+                pids.append(sorted(w.pid for w in loader._loader._iterator._workers))
+        if workers:
+            assert pids[0] == pids[1] and len(pids[0]) == 2  # the same processes served both epochs
+        for a, b in zip(eager.test_batches(3, batch_size=2), loader.test(3, batch_size=2), strict=True):
+            assert_same(a, b)
 
 
 def test_writer_chunks_along_frames(data):

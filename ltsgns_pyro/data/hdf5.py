@@ -312,8 +312,10 @@ class TrajectoryFile:
         """:meth:`read_positions` through ``os.pread`` at known :meth:`position_layouts` (no HDF5 call):
         the same arrays, normalised the same way, several times faster."""
         mesh, kinematic = read_raw(fd, layouts[0]), read_raw(fd, layouts[1])
-        if self.normalized:
-            return self.normalization.apply(mesh), self.normalization.apply(kinematic)
+        if self.normalized:  # Normalization.apply's operations, in place in the fresh arrays
+            for x in (mesh, kinematic):
+                np.subtract(x, self.normalization.center, out=x)
+                np.divide(x, self.normalization.scale, out=x)
         return mesh, kinematic
 
     def shapes(self, index: int, handle: h5py.File | None = None) -> dict[str, tuple[int, ...]]:
