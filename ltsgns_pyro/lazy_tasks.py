@@ -32,7 +32,7 @@ import h5py
 import numpy as np
 import torch
 
-from ltsgns_pyro.data.hdf5 import DatasetError, RawLayout, TrajectoryFile
+from ltsgns_pyro.data.hdf5 import DatasetError, RawLayout, TrajectoryFile, read_raw
 from ltsgns_pyro.data.lru import ByteLRU, nbytes
 from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, split_graphs
@@ -233,11 +233,46 @@ class LazyTaskSet(TaskSet):
             (traj, anchor), lambda: self.graphs(self._trajectory(traj), anchor, self.dtype)
         )
 
-    def _batch_graph(self, trajs: Sequence[Trajectory], traj_index: Sequence[int], anchors: Sequence[int]) -> Graph:
+    def _batch_graph(
+        self, traj_index: Sequence[int], anchors: Sequence[int], trajs: Sequence[Trajectory] | None = None
+    ) -> Graph:
         """From the graph store where it holds the batch's graphs, else as :meth:`TaskSet._batch_graph`."""
         if self.store is not None and self.store.covers(traj_index, anchors):
             return self.store.batch(traj_index, anchors)
-        return super()._batch_graph(trajs, traj_index, anchors)
+        return super()._batch_graph(traj_index, anchors, trajs)
+
+    def _gather_frames(
+        self, traj_index: Sequence[int], sels: Sequence[Sequence]
+    ) -> tuple[list[np.ndarray], list[Trajectory] | None]:
+        """As :meth:`TaskSet._gather_frames`; with a graph store (no trajectory needed for the graphs), a
+        trajectory that is not cached but whose static entry is gives only its mesh positions, one plain
+        read, and only the selected frames are normalised (the same operations, so the same bits)."""
+        if self.store is None:
+            return super()._gather_frames(traj_index, sels)
+        rows: dict[int, tuple[np.ndarray, bool]] = {}  # traj -> (positions, normalised?)
+        for i in traj_index:
+            if i in rows:
+                continue
+            tr = self.cache.get(i)
+            record = self.static_cache.get(i) if tr is None else None
+            if tr is None and (record is None or record.layouts is None):
+                tr = self._trajectory(i)
+            if tr is not None:
+                rows[i] = tr.mesh_pos, True
+            else:
+                rows[i] = read_raw(self._descriptor(), record.layouts[0]), False  # world units
+        norm = self.file.normalization
+        out = []
+        for sel in sels:
+            frames = []
+            for i, k in zip(traj_index, sel, strict=True):
+                pos, done = rows[i]
+                x = pos[k] if done else norm.apply(pos[k])
+                if not (done or np.isfinite(x).all()):
+                    raise DatasetError(f"{self.file.path}: trajectory {i}: positions contain NaN or Inf")
+                frames.append(x)
+            out.append(np.stack(frames))
+        return out, None
 
     def _cached_graph(self, key: tuple[int, int]) -> Graph | None:
         if self.keeps_graphs is False or self.graph_cache.limit_bytes == 0:

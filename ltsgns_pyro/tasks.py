@@ -323,7 +323,17 @@ class TaskSet:
             self._graphs[key] = self.graphs(self._trajectory(traj), anchor, self.dtype)
         return self._graphs[key]
 
-    def _batch_graph(self, trajs: Sequence[Trajectory], traj_index: Sequence[int], anchors: Sequence[int]) -> Graph:
+    def _gather_frames(
+        self, traj_index: Sequence[int], sels: Sequence[Sequence]
+    ) -> tuple[list[np.ndarray], list[Trajectory] | None]:
+        """For each selection (one frame index or index array per task), the tasks' normalised float64 mesh
+        frames stacked ``[B, ...]``; and the trajectories read for it (None where none were read)."""
+        trajs = [self._trajectory(i) for i in traj_index]
+        return [np.stack([tr.mesh_pos[k] for tr, k in zip(trajs, sel, strict=True)]) for sel in sels], trajs
+
+    def _batch_graph(
+        self, traj_index: Sequence[int], anchors: Sequence[int], trajs: Sequence[Trajectory] | None = None
+    ) -> Graph:
         """The batch's anchor graphs, equal bit for bit to ``batch_graphs([self.graph(i, a) ...])``.
 
         Cached graphs are concatenated; the missing ones are built together in one vectorised pass
@@ -338,7 +348,8 @@ class TaskSet:
         miss = [b for b, g in enumerate(got) if g is None]
         if not miss:
             return batch_graphs(got)
-        built = self.graphs.batch_at([trajs[b] for b in miss], [anchors[b] for b in miss], self.dtype)
+        tr = [trajs[b] if trajs is not None else self._trajectory(traj_index[b]) for b in miss]
+        built = self.graphs.batch_at(tr, [anchors[b] for b in miss], self.dtype)
         pieces = self._store_graphs([keys[b] for b in miss], built)
         if len(miss) == len(keys):
             return built
@@ -424,23 +435,21 @@ class TaskSet:
         ti = torch.as_tensor(traj_index, dtype=torch.long)
         a_t = torch.as_tensor(anchors, dtype=torch.long)
         c_t = torch.as_tensor(ctx)
-        trajs = [self._trajectory(i) for i in traj_index]
+        tgt = None if target_steps is None else torch.as_tensor(list(target_steps), dtype=torch.long)
+        sels = [anchors] + ([list(ctx)] if self.context == "mesh" else [])
+        sels += [] if tgt is None else [[tgt.numpy()] * len(traj_index)]
         # only the frames the batch needs, gathered in float64 and cast like torch.as_tensor(mesh_pos, dtype)
-        frames = lambda sel: torch.from_numpy(  # noqa: E731
-            np.stack([tr.mesh_pos[k] for tr, k in zip(trajs, sel, strict=True)])
-        ).to(self.dtype)
-        anchor_pos = frames(anchors)
-        context_pos = frames(list(ctx)) if self.context == "mesh" else None
+        arrays, trajs = self._gather_frames(traj_index, sels)
+        gathered = [torch.from_numpy(x).to(self.dtype) for x in arrays]
+        anchor_pos = gathered[0]
+        context_pos = gathered[1] if self.context == "mesh" else None
+        target_pos = None if tgt is None else gathered[-1]
         clouds = mask = None
         if self.context == "pointcloud":
             clouds = torch.stack([self._clouds(i, ctx[b], seed, epoch) for b, i in enumerate(traj_index)])
             mask = torch.ones(clouds.shape[:3], dtype=torch.bool)
-        target_pos = tgt = None
-        if target_steps is not None:
-            tgt = torch.as_tensor(list(target_steps), dtype=torch.long)
-            target_pos = frames([tgt.numpy()] * len(trajs))
         return TaskBatch(
-            graph=self._batch_graph(trajs, traj_index, anchors),
+            graph=self._batch_graph(traj_index, anchors, trajs),
             anchor_pos=anchor_pos,
             anchor_steps=a_t,
             context_steps=c_t,
