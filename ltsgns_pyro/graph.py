@@ -311,7 +311,7 @@ class AnchorGraphBuilder:
 
         When the trajectories share their mesh and collider topology (``edges``, ``collider_faces``: the same
         arrays or equal ones) the B graphs are built by one :class:`BatchGraphBuilder` call (float64, edges in
-        graph-major order, cast to ``dtype`` at the end, as :func:`build_graph` does), about 10x cheaper than B
+        graph-major order, cast to ``dtype`` at the end, as :func:`build_graph` does), about 4x cheaper than B
         separate builds; otherwise, or for a subclass that builds its graphs differently, graph by graph.
         """
         anchors = [int(a) for a in anchors]

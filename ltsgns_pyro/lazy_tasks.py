@@ -16,8 +16,13 @@ for bit. ``cache_mb`` megabytes are split between three :class:`~ltsgns_pyro.dat
   task of that trajectory; when they do not fit, the share goes to the trajectories.
 * ``trajectories`` (the rest): decoded trajectories (normalised float64 positions).
 
-Memory use is the cache bound plus one batch, whatever the size of the data set (and the file's list of
-trajectory group names). Each process (``DataLoader`` worker) opens the file itself and keeps
+With ``graph_store`` the anchor graphs are built once into a :class:`~ltsgns_pyro.graph_store.GraphStore`
+file and read back per batch; a batch then needs only the mesh positions of its trajectories (one plain
+read of an uncached trajectory, only the used frames normalised) and the graph share goes to trajectories.
+
+Memory use is the cache bound plus one batch and libhdf5's metadata cache of the open file (bounded to
+:data:`HDF5_METADATA_BYTES`), whatever the size of the data set (and the file's list of trajectory group
+names). Each process (``DataLoader`` worker) opens the file itself and keeps
 its own cache.
 """
 
@@ -43,6 +48,7 @@ from ltsgns_pyro.tasks import TOPOLOGY_FIELDS, TaskSet, share_topology
 MB = 1 << 20
 STATIC_SHARE = 1 / 8  # part of the cache bound for the per-trajectory parts (material, parameters, layout)
 RECORD_BYTES = 512  # counted per static entry for its Python objects (scalars, parameter dict, layout)
+HDF5_METADATA_BYTES = 1 << 20  # bound of libhdf5's metadata cache of the open data file
 MAX_TOPOLOGIES = 8  # distinct topologies stored once per file; beyond, entries carry (and count) their own
 
 
@@ -175,6 +181,12 @@ class LazyTaskSet(TaskSet):
     def _open(self) -> None:
         if self._h5 is None or self._h5_pid != os.getpid():
             self._h5 = h5py.File(self.file.path, "r")
+            # HDF5 keeps the object headers it has visited in a metadata cache of up to 32 MB by default,
+            # which would grow with the number of trajectories read: bound it (the raw re-reads bypass HDF5)
+            config = self._h5.id.get_mdc_config()
+            config.set_initial_size, config.initial_size = True, HDF5_METADATA_BYTES
+            config.min_size, config.max_size = HDF5_METADATA_BYTES // 4, HDF5_METADATA_BYTES
+            self._h5.id.set_mdc_config(config)
             self._fd = os.open(self.file.path, os.O_RDONLY)
             self._h5_pid = os.getpid()
 

@@ -337,7 +337,7 @@ class TaskSet:
         """The batch's anchor graphs, equal bit for bit to ``batch_graphs([self.graph(i, a) ...])``.
 
         Cached graphs are concatenated; the missing ones are built together in one vectorised pass
-        (:meth:`AnchorGraphBuilder.batch_at`, about 10x cheaper than building them one by one) and, where this
+        (:meth:`AnchorGraphBuilder.batch_at`, about 4x cheaper than building them one by one) and, where this
         task set keeps graphs (:meth:`_store_graphs`), split and cached. A batch never shares memory with the
         cache.
         """
