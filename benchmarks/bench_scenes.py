@@ -1,9 +1,15 @@
 """Benchmark the ground-truth scene generators (SPEC §1, issue 2).
 
-Times one trajectory per seed for each task, a tissue trajectory with the current linear-solver policy
-(extrapolated CG initial guess, refactorisation when CG slows down) against the issue-7 policy in the same
-process (with the accuracy check: max position difference relative to the largest displacement), and a
-plate scene with vs without its contact effect (the same scene minus ``disk_contact``, same sub-steps).
+Times one trajectory per seed for each task, a tissue trajectory with the current linear solver (matrix-free
+P2 stiffness products, refactorisation by the drift rule with the reused SuperLU ordering) against the previous
+one (step matrix assembled every sub-step, refactorisation only when a solve needs more than ``REFACTOR_ITER``
+iterations, ordering recomputed) in the same process, alternating, with the accuracy check (max position
+difference relative to the largest displacement), and a plate scene with vs without its contact effect (the
+same scene minus ``disk_contact``, same sub-steps). Both tissue solvers share the element kernels of this
+version (the batched polar decomposition, grouped ``K₀``), so the ratio is the linear solver's share only.
+
+The tissue's cost depends on ν (seed 1, ν = 0, needs about half the CG iterations of ν = −0.9 or 0.49), so
+the tissue seeds cover the three discrete ν: the data-set estimate uses their mean.
 Timing is printed, never asserted. The last line is
 exactly ``plate_s_per_traj=X tissue_s_per_traj=Y contact_share=Z`` with
 ``Z = (t_with − t_without) / t_without``.
@@ -23,11 +29,12 @@ import numpy as np
 from ltsgns_pyro.families import family
 from ltsgns_pyro.scenes import Simulator, build_plate_scene
 from ltsgns_pyro.scenes.plate import PLATE_STEPS
-from ltsgns_pyro.scenes.solver import REFACTOR_ITER
 from ltsgns_pyro.scenes.tissue import SETTLE_ITERATIONS, TISSUE_STEPS, build_tissue_scene
 
+TISSUE_SEEDS_QUICK = (1, 2, 4)  # ν = 0, −0.9, 0.49
 
-def time_generator(task: str, seeds: range) -> np.ndarray:
+
+def time_generator(task: str, seeds) -> np.ndarray:
     gen = family(task).generator
     out = []
     for s in seeds:
@@ -53,15 +60,16 @@ def time_contact(seeds: range, repeats: int) -> tuple[float, float]:
 
 
 def time_tissue_solver(seed: int) -> dict[str, tuple[float, int, int, np.ndarray]]:
-    """One tissue trajectory with the current CG policy and with the issue-7 policy (no initial guess,
-    refactorise only when CG fails): ``{label: (seconds, CG iterations, factorisations, positions)}``,
-    same process, alternating (the element kernels are the current ones in both)."""
+    """One tissue trajectory with the previous and with the current linear solver:
+    ``{label: (seconds, CG iterations, factorisations, positions)}``, same process, alternating."""
     out = {}
-    for label, warm, refactor in (("issue-7 policy", False, None), ("current", True, REFACTOR_ITER)):
+    for label, new in (("previous solver", False), ("current solver", True)):
         scene, _ = build_tissue_scene(seed)
         t0 = time.perf_counter()
         sim = Simulator(scene)
-        sim.warm_start, sim.solver.refactor_iter = warm, refactor
+        sim.matrix_free = sim.solver.reuse_ordering = new
+        if not new:
+            sim.solver.factor_cost = None
         sim.settle(SETTLE_ITERATIONS)
         pos = sim.run(TISSUE_STEPS).positions
         out[label] = (time.perf_counter() - t0, sim.solver.cg_iterations, sim.solver.factorizations, pos)
@@ -72,20 +80,21 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few seeds, finishes within ~60 s")
     args = ap.parse_args(argv)
-    n_plate, n_tissue, repeats = (6, 1, 2) if args.quick else (30, 10, 3)
+    n_plate, repeats = (6, 2) if args.quick else (30, 3)
+    tissue_seeds = TISSUE_SEEDS_QUICK if args.quick else range(1, 13)
     print(f"load average at start (1/5/15 min): {os.getloadavg()} on {os.cpu_count()} cores")
     family("plate").generator(0)  # warm-up (imports, caches)
     rows = []
     plate = time_generator("plate", range(1, 1 + n_plate))
     rows.append(("plate", plate))
-    tissue = time_generator("tissue", range(1, 1 + n_tissue))
+    tissue = time_generator("tissue", tissue_seeds)
     rows.append(("tissue", tissue))
-    policies = time_tissue_solver(1)
+    policies = time_tissue_solver(4)
     (t_old, it_old, f_old, p_old), (t_new, it_new, f_new, p_new) = policies.values()
     diff = np.abs(p_new - p_old).max() / np.abs(p_old - p_old[0]).max()
     for label, (t, it, nf, _) in policies.items():
-        print(f"tissue seed 1, {label:<15}{t:8.3f} s  {it:5d} CG iterations  {nf:3d} factorisations")
-    print(f"tissue CG policy speed-up {t_old / t_new:.2f}x; max |x_new - x_old| / max displacement = {diff:.2e}")
+        print(f"tissue seed 4 (nu=0.49), {label:<16}{t:8.3f} s  {it:5d} CG iterations  {nf:3d} factorisations")
+    print(f"tissue solver speed-up {t_old / t_new:.2f}x; max |x_new - x_old| / max displacement = {diff:.2e}")
     t_with, t_without = time_contact(range(100, 100 + max(2, n_plate // 2)), repeats)
     share = (t_with - t_without) / t_without
     print(f"{'task':<8}{'n':>4}{'mean s':>10}{'min s':>10}{'max s':>10}{'dataset (2 workers)':>22}")

@@ -43,7 +43,9 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 2  # 2: /traj_*/prescribed (prescribed-node mask)
 READABLE_SCHEMAS = (1, 2)
-GENERATOR_VERSION = "3"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue
+GENERATOR_VERSION = "4"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue;
+# 4: fast tissue solver (matrix-free CG, drift-rule refactorisation, batched polar): same physics, positions
+# differ from version 3 within the solver tolerance (rounding-level bytes change)
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 

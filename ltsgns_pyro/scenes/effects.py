@@ -22,6 +22,7 @@ import scipy.sparse as sp
 
 from .elasticity import _polar_3d
 from .elements import element_model
+from .operator import RotatedStiffness
 
 if TYPE_CHECKING:
     from .scene import Scene
@@ -67,7 +68,13 @@ def overrides(effect: Effect, hook: str) -> bool:
 
 class Elasticity(Effect):
     """Corotational elasticity: P1 (plane-stress triangles, tetrahedra; ``elasticity.py``) or P2 tetrahedra
-    with mean-dilatation volumetric term (``quadratic.py``), chosen by the cell width."""
+    with mean-dilatation volumetric term (``quadratic.py``), chosen by the cell width.
+
+    P2 with ``ctx.matrix_free`` (the default) does not add ``h² K`` to the data array: it leaves the
+    matrix-free :class:`~ltsgns_pyro.scenes.operator.RotatedStiffness` in ``ctx.k_operator`` and its
+    coefficient in ``ctx.k_coef`` (the integrator solves with products and assembles ``K`` only when the
+    linear solver refactorises).
+    """
 
     name = "elasticity"
 
@@ -86,18 +93,29 @@ class Elasticity(Effect):
             dest = ctx.pattern.map.reshape(ne, a, d, a, d).transpose(0, 2, 4, 1, 3).ravel()
             self._kron_scatter = sp.csr_matrix((np.ones(dest.size), (dest, np.arange(dest.size))),
                                                shape=(ctx.pattern.nnz, dest.size))
+        self._operator = None
+        if self._kron_scatter is not None:
+            self._operator = RotatedStiffness(self.model, ctx.num_nodes, self.stiffness_data)
+
+    def stiffness_data(self, R: np.ndarray) -> np.ndarray:
+        """CSR data (on ``ctx.pattern``) of the tangent stiffness ``Σ_e R K₀ Rᵀ`` at element rotations ``R``."""
+        if self._kron_scatter is not None:
+            return self._kron_scatter @ self.model.stiffness_rotated(R).ravel()
+        return self.ctx.pattern.assemble(self.model.stiffness_blocks(R))
 
     def assemble(self, ctx, x, v, t1, h, A, rhs) -> None:
         fe, R = self.model.forces_and_rotations(x.reshape(-1, ctx.dim))
-        if self._kron_scatter is not None:
-            kdata = self._kron_scatter @ self.model.stiffness_rotated(R).ravel()
-        else:
-            kdata = ctx.pattern.assemble(self.model.stiffness_blocks(R))
-        kv = ctx.pattern.matvec(kdata, v)
-        ctx.k_elastic, ctx.k_elastic_v = kdata, kv
         if ctx.dim == 3:  # per-node rotations for the corotated preconditioner (solver.py)
             ctx.node_rotations = _polar_3d((self._incidence @ R.reshape(-1, 9)).reshape(-1, 3, 3))
-        A += (h * h) * kdata
+        if self._operator is not None and ctx.matrix_free:
+            self._operator.update(R)
+            kv = self._operator.matvec(v)
+            ctx.k_operator, ctx.k_coef, ctx.k_elastic_v = self._operator, ctx.k_coef + h * h, kv
+        else:
+            kdata = self.stiffness_data(R)
+            kv = ctx.pattern.matvec(kdata, v)
+            ctx.k_elastic, ctx.k_elastic_v = kdata, kv
+            A += (h * h) * kdata
         rhs += h * ctx.pattern.scatter(fe) - (h * h) * kv
 
 
@@ -136,8 +154,11 @@ class RayleighDamping(Effect):
         if self.alpha and ctx.mass is not None:
             A[ctx.pattern.dof_diag] += (h * self.alpha) * ctx.mass
             rhs -= (h * self.alpha) * ctx.mass * v
-        if self.beta and ctx.k_elastic is not None:
-            A += (h * self.beta) * ctx.k_elastic
+        if self.beta and ctx.k_elastic_v is not None:
+            if ctx.k_elastic is not None:
+                A += (h * self.beta) * ctx.k_elastic
+            else:  # matrix-free elastic stiffness: the step matrix is A + k_coef K
+                ctx.k_coef += h * self.beta
             rhs -= (h * self.beta) * ctx.k_elastic_v
 
 

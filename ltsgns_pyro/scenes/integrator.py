@@ -27,6 +27,7 @@ import numpy as np
 from .effects import Effect, overrides
 from .elements import element_model
 from .mesh import min_edge_length
+from .operator import LazyMatrix
 from .registry import effect_class
 from .scene import Scene, SimulationError
 from .solver import StepSolver
@@ -96,6 +97,7 @@ class Simulator:
         auto = int(np.floor(travel / (0.25 * self.ctx.min_edge))) + 1
         self.substeps = int(scene.substeps) if scene.substeps is not None else max(auto, int(scene.min_substeps))
         self.solver = StepSolver()
+        self.matrix_free = True
         self.warm_start = True  # CG initial guess extrapolated from earlier sub-steps' Δv (see _guess)
         self.warm_start_order = WARM_START_ORDER
         self._history: list[np.ndarray] = []  # Δv on the free DOFs of the latest sub-steps of length _history_h
@@ -118,7 +120,8 @@ class Simulator:
         x, v = self.x, self.v
         A = np.zeros(self.ctx.pattern.nnz)
         rhs = np.zeros_like(x)
-        self.ctx.k_elastic = self.ctx.k_elastic_v = self.ctx.node_rotations = None
+        self.ctx.k_elastic = self.ctx.k_elastic_v = self.ctx.node_rotations = self.ctx.k_operator = None
+        self.ctx.k_coef = 0.0
         for e in self._assemblers:
             e.assemble(self.ctx, x, v, t1, h, A, rhs)
         dv = np.zeros_like(x)
@@ -164,18 +167,62 @@ class Simulator:
             self._history, self._history_h = [], h
         self._history = [*self._history[-self.warm_start_order:], dv_free.copy()]
 
+    @property
+    def matrix_free(self) -> bool:
+        """Solve with matrix-free products of the P2 stiffness (``operator.py``), assembling it only when the
+        linear solver refactorises (default); ``False``: assemble the step matrix every sub-step. Always
+        ``False`` in a scene with contact effects: their penalty scale reads the assembled ``diag(A)``."""
+        return self.ctx.matrix_free
+
+    @matrix_free.setter
+    def matrix_free(self, value: bool) -> None:
+        self.ctx.matrix_free = bool(value) and not self._iterative
+
     def _solve(self, A: np.ndarray, rhs: np.ndarray, dv: np.ndarray, h: float, reuse: bool,
                x0: np.ndarray | None = None) -> np.ndarray:
-        """``Δv`` on the free DOFs: ``A_ff Δv_f = rhs_f − A_fk Δv_k``."""
+        """``Δv`` on the free DOFs: ``A_ff Δv_f = rhs_f − A_fk Δv_k`` (step matrix ``A + k_coef K`` when the
+        stiffness is matrix-free)."""
+        rot = None
+        if self.ctx.node_rotations is not None and reuse:
+            rot = self.ctx.node_rotations[self.free[:: self.dim] // self.dim]
+        kop = self.ctx.k_operator
+        if kop is not None:
+            diag = A[self.ctx.pattern.dof_diag]
+            # the rest of A is diagonal (mass, damping)? (bit patterns: a −0.0 counts as an entry, conservatively)
+            if np.count_nonzero(A.view(np.int64)) == np.count_nonzero(diag.view(np.int64)):
+                return self.solver.solve(*self._free_operator(A, diag, rhs, dv), key=h, reuse=reuse, rot=rot, x0=x0)
+            A = A + self.ctx.k_coef * kop.data()  # other couplings in A: assemble the whole step matrix
         b = rhs[self.free]
         if self.kdofs.size:
             self._fk.data = A[self._fk_idx]
             b = b - self._fk @ dv[self.kdofs]
         self._ff.data = A[self._ff_idx]
-        rot = None
-        if self.ctx.node_rotations is not None and reuse:
-            rot = self.ctx.node_rotations[self.free[:: self.dim] // self.dim]
         return self.solver.solve(self._ff, b, key=h, reuse=reuse, rot=rot, x0=x0)
+
+    def _free_operator(self, A: np.ndarray, diag: np.ndarray, rhs: np.ndarray,
+                       dv: np.ndarray) -> tuple[LazyMatrix, np.ndarray]:
+        """``(A_ff, b)`` for the step matrix ``diag(d) + c K`` with ``K`` matrix-free: products embed the free
+        DOFs into a full vector (prescribed DOFs zero); the CSC block is assembled only on demand."""
+        kop, c, free, n = self.ctx.k_operator, self.ctx.k_coef, self.free, self.ctx.pattern.ndof
+
+        def full(p: np.ndarray) -> np.ndarray:
+            return diag * p + c * kop.matvec(p)
+
+        def matvec(pf: np.ndarray) -> np.ndarray:
+            p = np.zeros(n)
+            p[free] = pf
+            return full(p)[free]
+
+        def assemble():
+            self._ff.data = (A + c * kop.data())[self._ff_idx]
+            return self._ff
+
+        b = rhs[free]
+        if self.kdofs.size:
+            p = np.zeros(n)
+            p[self.kdofs] = dv[self.kdofs]
+            b = b - full(p)[free]
+        return LazyMatrix(free.size, matvec, assemble), b
 
     def check(self, frame: int) -> float:
         """Raise :class:`SimulationError` naming seed, frame and element if any J ≤ 0 or any NaN."""

@@ -33,6 +33,9 @@ EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 _A, _B = 0.5854101966249685, 0.1381966011250105
 QUAD_POINTS = np.array([[_A, _B, _B, _B], [_B, _A, _B, _B], [_B, _B, _A, _B], [_B, _B, _B, _A]])  # barycentric
 HRZ_SHARE = np.array([1 / 36] * 4 + [4 / 27] * 6)
+# k0_groups: members of a group share one K₀ to this relative tolerance; above MAX_K0_GROUPS, one group per element
+K0_GROUP_RTOL = 1e-12
+MAX_K0_GROUPS = 64
 # reorienting a tet swaps corners 1 and 2; this permutes the 10 node columns consistently
 _SWAP12 = [0, 2, 1, 3, 5, 4, 6, 7, 9, 8]
 
@@ -63,6 +66,7 @@ class CorotationalP2:
     mu: float
     _k0_kron: np.ndarray | None = field(default=None, repr=False)  # K₀ as [Ne, (j,k), (a,b)], see below
     _grads_all: np.ndarray | None = field(default=None, repr=False)
+    _groups: tuple | None = field(default=None, repr=False)  # elements sharing one K₀, see k0_groups
 
     @classmethod
     def build(cls, nodes: np.ndarray, cells: np.ndarray, youngs_modulus: float, poisson_ratio: float):
@@ -124,11 +128,53 @@ class CorotationalP2:
         """Element rotations ``R`` of ``F̄ = R S`` (polar decomposition)."""
         return _polar_3d(self.mean_deformation_gradient(x))
 
+    def k0_groups(self) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """Elements sorted into groups with the same ``K₀``: ``(order [Ne], bounds [G+1], k0t [G, 30, 30])``.
+
+        Group ``g`` holds the elements ``order[bounds[g]:bounds[g+1]]`` and ``k0t[g]`` is the transposed
+        ``K₀`` of its first element; every member's own ``K₀`` equals it to ``K0_GROUP_RTOL`` of ``max |K₀|``
+        (a structured mesh: the 6 Kuhn tetrahedra of a box cell, equal up to rounding of the coordinates).
+        Products with ``K₀`` are then a few dense GEMMs instead of ``Ne`` small ones. A mesh with more than
+        ``MAX_K0_GROUPS`` distinct ``K₀`` is not grouped: ``(arange(Ne), None, k0t [Ne, 30, 30])``.
+        """
+        if self._groups is None:
+            ne = self.k0.shape[0]
+            flat = self.k0.reshape(ne, 900)
+            scale = float(np.abs(flat).max())
+            _, first, inv = np.unique(np.round(flat / scale, 8), axis=0, return_index=True, return_inverse=True)
+            inv = inv.ravel()
+            close = np.abs(flat - flat[first[inv]]).max(axis=1) <= K0_GROUP_RTOL * scale
+            if first.size > MAX_K0_GROUPS or not close.all():
+                self._groups = (np.arange(ne), None, np.swapaxes(self.k0, 1, 2).copy())
+            else:
+                order = np.argsort(inv, kind="stable")
+                bounds = np.concatenate([[0], np.cumsum(np.bincount(inv, minlength=first.size))])
+                self._groups = (order, bounds, np.swapaxes(self.k0[first], 1, 2).copy())
+        return self._groups
+
+    def k0_apply(self, u: np.ndarray, sorted_order: bool = False) -> np.ndarray:
+        """``K₀_e u_e`` for ``u [Ne, 30]`` (``(node, dim)`` order), by the groups of :meth:`k0_groups`.
+
+        ``sorted_order=True``: ``u`` and the result are in the groups' element order ``order`` (no gathers).
+        """
+        order, bounds, k0t = self.k0_groups()
+        if bounds is None:  # not grouped: one K₀ per element (order is the identity)
+            return np.matmul(u[:, None, :], k0t)[:, 0]
+        out = np.empty_like(u)
+        for g in range(k0t.shape[0]):
+            if sorted_order:
+                sl = slice(bounds[g], bounds[g + 1])
+                np.matmul(u[sl], k0t[g], out=out[sl])
+            else:
+                idx = order[bounds[g]:bounds[g + 1]]
+                out[idx] = u[idx] @ k0t[g]
+        return out
+
     def forces_and_rotations(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Element nodal forces ``[Ne, 10, 3] = −R K₀ (Rᵀ x_e − X_e)`` (Q2) and the rotations ``R``."""
         R = self.rotations_of(x)
         local = np.matmul(x[self.cells], R) - self.rest  # rows: (Rᵀ x_a)ᵀ − X_aᵀ
-        fl = -np.matmul(self.k0, local.reshape(-1, 30, 1)).reshape(-1, 10, 3)
+        fl = -self.k0_apply(local.reshape(-1, 30)).reshape(-1, 10, 3)
         return np.matmul(fl, np.swapaxes(R, 1, 2)), R
 
     def nodal_forces(self, x: np.ndarray) -> np.ndarray:

@@ -21,56 +21,110 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from .operator import LazyMatrix, assembled
+
 DIRECT_MAX_DOFS = 1500
 DENSE_MAX_DOFS = 400  # below this a dense Cholesky is faster than SuperLU (the plate: 144 free DOFs)
 # Refactorise once a solve needs more CG iterations than this. A float32 factorisation of the tissue
 # (5085 free DOFs) costs about as much as 40-60 preconditioned iterations, and the count grows by ~1 per
 # 10 sub-steps as the body rotates away from the factorised state; measured in benchmarks/bench_scenes.py.
 REFACTOR_ITER = 8
+# ... and once the iterations lost to the preconditioner's drift pay for a new one (the "rent or buy" rule):
+# the excess of each solve's iterations over the fewest any solve needed since the factorisation, summed, reaches
+# FACTOR_COST, the cost of a factorisation (assembly + float32 SuperLU with the reused ordering) in CG
+# iterations (one triangular-solve pair and one product each). A fresh float32 factorisation of the tissue
+# reduces the residual ~1e5-fold per iteration, one 200 sub-steps old only ~3-fold. The rule counts iterations
+# only, so it is deterministic; measured in benchmarks/bench_scenes.py.
+FACTOR_COST = 15
 
 
-def factorize(a: sp.csc_matrix):
+def factorize(a: sp.csc_matrix, ordering: str = "MMD_AT_PLUS_A"):
     """SuperLU factorisation of an SPD matrix with symmetric pivoting (SPEC §1 solver facts)."""
-    return splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    return splu(a, permc_spec=ordering, diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+class SymbolicReuse:
+    """The fill-reducing ordering of the first factorisation on a sparsity pattern, reused for later ones.
+
+    SuperLU recomputes its ordering on every call (about half the time of a factorisation of the tissue
+    matrix). The ordering depends only on the pattern, so later matrices on the same pattern are permuted by
+    a precomputed data index map (``B = A[q][:, q]``, ``q = argsort(perm_c)``) and factorised in ``NATURAL``
+    order: the same fill (2.07 M entries for the tissue), 2× faster. Solves permute in and out.
+    """
+
+    def __init__(self, a: sp.csc_matrix, lu) -> None:
+        self.q = np.argsort(lu.perm_c)
+        self.indptr, self.indices = a.indptr.copy(), a.indices.copy()
+        tmpl = sp.csc_matrix((np.arange(1, a.nnz + 1, dtype=np.float64), a.indices, a.indptr), shape=a.shape)
+        tmpl = tmpl[self.q][:, self.q].tocsc()
+        tmpl.sort_indices()
+        self.idx = np.rint(tmpl.data).astype(np.int64) - 1
+        self.template = tmpl
+
+    def matches(self, a: sp.csc_matrix) -> bool:
+        return np.array_equal(a.indptr, self.indptr) and np.array_equal(a.indices, self.indices)
+
+    def factorize(self, a: sp.csc_matrix, dtype=np.float32):
+        """``(lu, q)``: SuperLU of ``A[q][:, q]`` in ``NATURAL`` order; ``A x = r`` is ``x[q] = lu.solve(r[q])``."""
+        t = self.template
+        b = sp.csc_matrix((a.data[self.idx].astype(dtype), t.indices, t.indptr), shape=t.shape)
+        return factorize(b, "NATURAL"), self.q
 
 
 class StepSolver:
     """Solve ``A x = b`` for a sequence of slowly changing SPD matrices on one sparsity pattern."""
 
     def __init__(self, rtol: float = 1e-8, max_iter: int = 25, direct_max_dofs: int = DIRECT_MAX_DOFS,
-                 refactor_iter: int | None = REFACTOR_ITER) -> None:
+                 refactor_iter: int | None = REFACTOR_ITER, factor_cost: int | None = FACTOR_COST) -> None:
         self.rtol, self.max_iter, self.direct_max = float(rtol), int(max_iter), int(direct_max_dofs)
         if refactor_iter is not None and not 0 < int(refactor_iter) <= self.max_iter:
             raise ValueError(f"StepSolver: refactor_iter must lie in [1, max_iter={self.max_iter}], "
                              f"got {refactor_iter}")
         self.refactor_iter = None if refactor_iter is None else int(refactor_iter)
+        if factor_cost is not None and int(factor_cost) < 1:
+            raise ValueError(f"StepSolver: factor_cost must be >= 1 (or None: no drift test), got {factor_cost}")
+        self.factor_cost = None if factor_cost is None else int(factor_cost)
+        self._fewest: int | None = None  # fewest iterations of a solve since the last factorisation
+        self._excess = 0  # iterations above that, summed
         self._stale = False
         self._lu = None
+        self._perm: np.ndarray | None = None  # the cached factorisation is of A[perm][:, perm] (SymbolicReuse)
+        self._symbolic: SymbolicReuse | None = None
+        self.reuse_ordering = True  # False: SuperLU recomputes the ordering at every factorisation
         self._key: float | None = None
         self._rot: np.ndarray | None = None
         self.factorizations = 0
         self.cg_iterations = 0
 
-    def _factor(self, a: sp.csc_matrix, key: float, rot: np.ndarray | None = None):
+    def _factor(self, a: sp.csc_matrix | LazyMatrix, key: float, rot: np.ndarray | None = None):
         """Cache a single-precision factorisation of ``a`` as the preconditioner (1.5× faster than float64;
         CG in float64 still converges to ``rtol``)."""
-        lu32 = factorize(a.astype(np.float32))
+        m = assembled(a)
+        if self.reuse_ordering and self._symbolic is not None and self._symbolic.matches(m):
+            lu32, self._perm = self._symbolic.factorize(m)
+        else:
+            lu32, self._perm = factorize(m.astype(np.float32)), None
+            self._symbolic = SymbolicReuse(m, lu32)
         self._lu, self._key, self._rot, self._stale = lu32, key, rot, False
+        self._fewest, self._excess = None, 0
         self.factorizations += 1
         return self._lu
 
-    def solve(self, a: sp.csc_matrix, b: np.ndarray, key: float, reuse: bool = True,
+    def solve(self, a: sp.csc_matrix | LazyMatrix, b: np.ndarray, key: float, reuse: bool = True,
               rot: np.ndarray | None = None, x0: np.ndarray | None = None) -> np.ndarray:
         """Solution of ``a x = b``; ``key`` (the step length) invalidates the cached factorisation.
+
+        ``a`` is a sparse matrix or a :class:`~ltsgns_pyro.scenes.operator.LazyMatrix` (matrix-free
+        products; assembled only for a factorisation or a direct solve).
 
         ``rot [n, d, d]``: optional per-node rotations of the (whole-node) unknowns, for the corotated
         preconditioner. ``x0``: optional initial guess for CG (e.g. extrapolated from earlier sub-steps);
         the stopping test ``‖b − a x‖ ≤ rtol ‖b‖`` does not depend on it.
         """
         if a.shape[0] <= DENSE_MAX_DOFS:
-            return sla.cho_solve(sla.cho_factor(a.toarray(), check_finite=False), b, check_finite=False)
+            return sla.cho_solve(sla.cho_factor(assembled(a).toarray(), check_finite=False), b, check_finite=False)
         if not reuse or a.shape[0] <= self.direct_max:
-            return factorize(a).solve(b)
+            return factorize(assembled(a)).solve(b)
         if self._lu is None or self._key != key or self._stale:
             self._factor(a, key, rot)
         start = self.cg_iterations
@@ -79,16 +133,24 @@ class StepSolver:
             self._factor(a, key, rot)
             x, ok = self._pcg(a, b, rot, x0)
             if not ok:
-                x = factorize(a).solve(b)
-        # the preconditioner has drifted: refactorise before the next solve (amortised, see REFACTOR_ITER)
-        self._stale = self.refactor_iter is not None and self.cg_iterations - start > self.refactor_iter
+                x = factorize(assembled(a)).solve(b)
+        # the preconditioner has drifted: refactorise before the next solve (see REFACTOR_ITER and FACTOR_COST)
+        its = self.cg_iterations - start
+        self._fewest = its if self._fewest is None else min(self._fewest, its)
+        self._excess += its - self._fewest
+        drift = self.factor_cost is not None and self._excess >= self.factor_cost
+        self._stale = drift or (self.refactor_iter is not None and its > self.refactor_iter)
         return x
 
     def _preconditioner(self, rot: np.ndarray | None):
-        lu32 = self._lu
+        lu32, perm = self._lu, self._perm
 
         def lu_solve(r: np.ndarray) -> np.ndarray:
-            return lu32.solve(r.astype(np.float32)).astype(np.float64)
+            if perm is None:
+                return lu32.solve(r.astype(np.float32)).astype(np.float64)
+            x = np.empty_like(r)
+            x[perm] = lu32.solve(r[perm].astype(np.float32))
+            return x
 
         if rot is None or self._rot is None:
             return lu_solve
@@ -102,7 +164,7 @@ class StepSolver:
 
         return apply
 
-    def _pcg(self, a: sp.csc_matrix, b: np.ndarray, rot: np.ndarray | None = None,
+    def _pcg(self, a: sp.csc_matrix | LazyMatrix, b: np.ndarray, rot: np.ndarray | None = None,
              x0: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
         """Conjugate gradients preconditioned with the cached factorisation; ``(x, converged)``."""
         lu = self._preconditioner(rot)

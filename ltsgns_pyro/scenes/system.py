@@ -77,6 +77,11 @@ class SystemContext:
     min_edge: float
     mass: np.ndarray | None = None
     has_elasticity: bool = False
-    k_elastic: np.ndarray | None = None
-    k_elastic_v: np.ndarray | None = None
+    k_elastic: np.ndarray | None = None  # CSR data of this sub-step's elastic stiffness K (assembled path)
+    k_elastic_v: np.ndarray | None = None  # K v
     node_rotations: np.ndarray | None = None
+    # matrix-free path (P2 elasticity, ``operator.RotatedStiffness``): K is not in the data array A; the step
+    # matrix is ``A + k_coef K`` and k_operator gives K p (and K's data on demand)
+    matrix_free: bool = True
+    k_operator: object | None = None
+    k_coef: float = 0.0
