@@ -34,14 +34,16 @@ from ltsgns_pyro.scenes.tissue import SETTLE_ITERATIONS, TISSUE_STEPS, build_tis
 TISSUE_SEEDS_QUICK = (1, 2, 4)  # ν = 0, −0.9, 0.49
 
 
-def time_generator(task: str, seeds) -> np.ndarray:
+def time_generator(task: str, seeds) -> tuple[np.ndarray, np.ndarray]:
+    """Wall and CPU seconds of the task's generator per seed."""
     gen = family(task).generator
-    out = []
+    wall, cpu = [], []
     for s in seeds:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         gen(s)
-        out.append(time.perf_counter() - t0)
-    return np.array(out)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return np.array(wall), np.array(cpu)
 
 
 def time_contact(seeds: range, repeats: int) -> tuple[float, float]:
@@ -59,20 +61,22 @@ def time_contact(seeds: range, repeats: int) -> tuple[float, float]:
     return float(np.median(with_c)), float(np.median(without_c))
 
 
-def time_tissue_solver(seed: int) -> dict[str, tuple[float, int, int, np.ndarray]]:
+def time_tissue_solver(seed: int) -> dict[str, tuple[float, float, int, int, np.ndarray]]:
     """One tissue trajectory with the previous and with the current linear solver:
-    ``{label: (seconds, CG iterations, factorisations, positions)}``, same process, alternating."""
+    ``{label: (seconds, CPU seconds, CG iterations, factorisations, positions)}``, same process, alternating
+    (CPU seconds of this process are less affected than wall time by other jobs sharing the core)."""
     out = {}
     for label, new in (("previous solver", False), ("current solver", True)):
         scene, _ = build_tissue_scene(seed)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sim = Simulator(scene)
         sim.matrix_free = sim.solver.reuse_ordering = new
         if not new:
             sim.solver.factor_cost = None
         sim.settle(SETTLE_ITERATIONS)
         pos = sim.run(TISSUE_STEPS).positions
-        out[label] = (time.perf_counter() - t0, sim.solver.cg_iterations, sim.solver.factorizations, pos)
+        out[label] = (time.perf_counter() - t0, time.process_time() - c0, sim.solver.cg_iterations,
+                      sim.solver.factorizations, pos)
     return out
 
 
@@ -85,23 +89,27 @@ def main(argv: list[str] | None = None) -> None:
     print(f"load average at start (1/5/15 min): {os.getloadavg()} on {os.cpu_count()} cores")
     family("plate").generator(0)  # warm-up (imports, caches)
     rows = []
-    plate = time_generator("plate", range(1, 1 + n_plate))
-    rows.append(("plate", plate))
-    tissue = time_generator("tissue", tissue_seeds)
-    rows.append(("tissue", tissue))
+    plate, plate_cpu = time_generator("plate", range(1, 1 + n_plate))
+    rows.append(("plate", plate, plate_cpu))
+    tissue, tissue_cpu = time_generator("tissue", tissue_seeds)
+    rows.append(("tissue", tissue, tissue_cpu))
     policies = time_tissue_solver(4)
-    (t_old, it_old, f_old, p_old), (t_new, it_new, f_new, p_new) = policies.values()
+    (t_old, c_old, _, _, p_old), (t_new, c_new, _, _, p_new) = policies.values()
     diff = np.abs(p_new - p_old).max() / np.abs(p_old - p_old[0]).max()
-    for label, (t, it, nf, _) in policies.items():
-        print(f"tissue seed 4 (nu=0.49), {label:<16}{t:8.3f} s  {it:5d} CG iterations  {nf:3d} factorisations")
-    print(f"tissue solver speed-up {t_old / t_new:.2f}x; max |x_new - x_old| / max displacement = {diff:.2e}")
+    for label, (t, c, it, nf, _) in policies.items():
+        print(f"tissue seed 4 (nu=0.49), {label:<16}{t:8.3f} s ({c:7.3f} s CPU)  {it:5d} CG iterations  "
+              f"{nf:3d} factorisations")
+    print(f"tissue solver speed-up {t_old / t_new:.2f}x wall, {c_old / c_new:.2f}x CPU; "
+          f"max |x_new - x_old| / max displacement = {diff:.2e}")
     t_with, t_without = time_contact(range(100, 100 + max(2, n_plate // 2)), repeats)
     share = (t_with - t_without) / t_without
-    print(f"{'task':<8}{'n':>4}{'mean s':>10}{'min s':>10}{'max s':>10}{'dataset (2 workers)':>22}")
-    sizes = {"plate": 945, "tissue": 840}
-    for task, t in rows:
-        est = sizes[task] * t.mean() / 2 / 60
-        print(f"{task:<8}{t.size:>4}{t.mean():>10.3f}{t.min():>10.3f}{t.max():>10.3f}{est:>17.1f} min")
+    print(f"{'task':<8}{'n':>4}{'mean s':>10}{'min s':>10}{'max s':>10}{'CPU s':>10}{'dataset (2 workers)':>22}"
+          f"{'from CPU s':>12}")
+    sizes = {t: sum(family(t).default_splits) for t in ("plate", "tissue")}  # the paper's splits: 945, 840
+    for task, t, c in rows:
+        est, est_cpu = sizes[task] * t.mean() / 2 / 60, sizes[task] * c.mean() / 2 / 60
+        print(f"{task:<8}{t.size:>4}{t.mean():>10.3f}{t.min():>10.3f}{t.max():>10.3f}{c.mean():>10.3f}"
+              f"{est:>17.1f} min{est_cpu:>8.1f} min")
     print(f"plate with contact {t_with:.4f} s, without {t_without:.4f} s (median of runs)")
     print(f"load average at end (1/5/15 min): {os.getloadavg()}")
     print(f"plate_s_per_traj={plate.mean():.4f} tissue_s_per_traj={tissue.mean():.4f} contact_share={share:.4f}")

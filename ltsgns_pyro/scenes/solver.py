@@ -31,11 +31,12 @@ DENSE_MAX_DOFS = 400  # below this a dense Cholesky is faster than SuperLU (the 
 REFACTOR_ITER = 8
 # ... and once the iterations lost to the preconditioner's drift pay for a new one (the "rent or buy" rule):
 # the excess of each solve's iterations over the fewest any solve needed since the factorisation, summed, reaches
-# FACTOR_COST, the cost of a factorisation (assembly + float32 SuperLU with the reused ordering) in CG
-# iterations (one triangular-solve pair and one product each). A fresh float32 factorisation of the tissue
-# reduces the residual ~1e5-fold per iteration, one 200 sub-steps old only ~3-fold. The rule counts iterations
-# only, so it is deterministic; measured in benchmarks/bench_scenes.py.
-FACTOR_COST = 15
+# FACTOR_COST, the cost of a factorisation (assembly + float32 SuperLU with the reused ordering, 79 ms CPU) in
+# CG iterations (a triangular-solve pair 2.7 ms, a product and vector work ~0.8 ms): about 23. A fresh float32
+# factorisation of the tissue reduces the residual ~1e5-fold per iteration, one 200 sub-steps old only ~3-fold.
+# The rule counts iterations only, so it is deterministic. Tissue seeds 1, 2, 4 (ν = 0, −0.9, 0.49), iterations
+# + 30 × factorisations: 3412 without the rule, 3650 / 3222 / 3079 with a cost of 8 / 15 / 25.
+FACTOR_COST = 25
 
 
 def factorize(a: sp.csc_matrix, ordering: str = "MMD_AT_PLUS_A"):
