@@ -47,10 +47,11 @@ def factorize(a: sp.csc_matrix, ordering: str = "MMD_AT_PLUS_A"):
 class SymbolicReuse:
     """The fill-reducing ordering of the first factorisation on a sparsity pattern, reused for later ones.
 
-    SuperLU recomputes its ordering on every call (about half the time of a factorisation of the tissue
+    SuperLU recomputes its ordering on every call (about 15 % of a factorisation of the tissue
     matrix). The ordering depends only on the pattern, so later matrices on the same pattern are permuted by
     a precomputed data index map (``B = A[q][:, q]``, ``q = argsort(perm_c)``) and factorised in ``NATURAL``
-    order: the same fill (2.07 M entries for the tissue), 2× faster. Solves permute in and out.
+    order: the same fill (2.1 M entries for the tissue), 0.40 s instead of 0.48 s at load 9 (one run each way
+    measured 0.20 vs 0.44 s, within the load noise). Solves permute in and out.
     """
 
     def __init__(self, a: sp.csc_matrix, lu) -> None:
