@@ -1,52 +1,128 @@
-"""The nearest-neighbour Chamfer term (SPEC §5) equals the dense formula in value and gradient, on the sampled
-path (candidates + certificate + fallback) and the chunked path, with padding masks."""
+"""The Chamfer term (SPEC §5) equals the brute-force formula in value, gradient and second derivative: the blocked
+two-way search of ``ltsgns_pyro.nearest`` padded clouds and masks, empty
+clouds, broadcast sample dims, near ties; finite differences through the point-cloud target of the model."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+from fakes import fake_plate
 
-from ltsgns_pyro.likelihood import chamfer_distance, nearest_indices, nearest_indices_sampled
+from ltsgns_pyro.graph import AnchorGraphBuilder
+from ltsgns_pyro.likelihood import chamfer_distance
+from ltsgns_pyro.model import LTSGNS, ModelConfig
+from ltsgns_pyro.nearest import nearest_both_ways
+from ltsgns_pyro.tasks import TaskSet
 
 
-def dense(pred, cloud, mask=None):
+def brute_force(pred, cloud, mask=None):
+    """Dense Chamfer: the full ``[..., P1, P2]`` matrix, masked ``amin`` both ways."""
     d2 = (pred.unsqueeze(-2) - cloud.unsqueeze(-3)).square().sum(-1)
     if mask is None:
         mask = torch.ones(cloud.shape[:-1], dtype=torch.bool)
+    mask = mask.expand(d2.shape[:-2] + mask.shape[-1:])
     count = mask.sum(-1)
-    has = count > 0
     t1 = torch.where(mask.unsqueeze(-2), d2, torch.inf).amin(-1).mean(-1)
-    t2 = (d2.amin(-2) * mask).sum(-1) / count.clamp_min(1)
-    return torch.where(has, t1 + t2, torch.zeros(()))
+    t2 = torch.where(mask, d2.amin(-2), 0.0).sum(-1) / count.clamp_min(1)
+    return torch.where(count > 0, t1, 0.0) + t2
 
 
-@pytest.mark.parametrize("spread", [0.003, 0.3, 3.0])
-@pytest.mark.parametrize("masked", [False, True])
-@pytest.mark.parametrize("dim", [2, 3])
-def test_sampled_chamfer_equals_dense(spread, masked, dim):
-    g = torch.Generator().manual_seed(int(spread * 1000) + dim)
-    base = torch.randn(3, 2, 12, dim, generator=g, dtype=torch.float64)
-    pred = (base + spread * torch.randn(6, 3, 2, 12, dim, generator=g, dtype=torch.float64)).requires_grad_(True)
-    cloud = base[..., torch.randint(0, 12, (40,), generator=g), :] + 0.05 * torch.randn(3, 2, 40, dim, generator=g,
-                                                                                       dtype=torch.float64)
+def scene(seed, dtype, dim=2, spread=0.3, S=6, L=(3, 2), P1=12, P2=40, masked=True):
+    g = torch.Generator().manual_seed(seed)
+    base = torch.randn(*L, P1, dim, generator=g, dtype=dtype)
+    pred = base + spread * torch.randn(S, *L, P1, dim, generator=g, dtype=dtype)
+    cloud = base[..., torch.randint(0, P1, (P2,), generator=g), :] + 0.05 * torch.randn(*L, P2, dim, generator=g,
+                                                                                        dtype=dtype)
     mask = None
     if masked:
-        mask = torch.rand(3, 2, 40, generator=g) > 0.4
+        mask = torch.rand(*L, P2, generator=g) > 0.4
         mask[0, 1] = False  # a cloud without real points contributes 0
-    got, want = chamfer_distance(pred, cloud, mask), dense(pred, cloud, mask)
-    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        cloud = torch.where(mask.unsqueeze(-1), cloud, 1e3)  # padding far away must not matter
+    return pred, cloud, mask
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("block", [1 << 18, 50])
+def test_chamfer_equals_brute_force(dtype, masked, dim, block, monkeypatch):
+    import ltsgns_pyro.nearest as nearest
+
+    monkeypatch.setattr(nearest, "BLOCK_ELEMENTS", block)
+    pred, cloud, mask = scene(dim + 10 * masked, dtype, dim, masked=masked)
+    pred.requires_grad_(True)
+    got, want = chamfer_distance(pred, cloud, mask), brute_force(pred, cloud, mask)
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=2e-6, atol=1e-6)
+    torch.testing.assert_close(got, want, **tol)
     if masked:
         assert (got[:, 0, 1] == 0).all()
     ga, = torch.autograd.grad(got.sum(), pred)
     gb, = torch.autograd.grad(want.sum(), pred)
-    torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(ga, gb, rtol=1e-10 if dtype == torch.float64 else 1e-4, atol=1e-6)
+    if masked:
+        assert (ga[:, 0, 1] == 0).all()  # an empty cloud gives no gradient
 
 
-def test_sampled_and_chunked_indices_agree():
-    g = torch.Generator().manual_seed(0)
-    pred = torch.randn(5, 4, 10, 2, generator=g, dtype=torch.float64)
-    cloud = torch.randn(4, 30, 2, generator=g, dtype=torch.float64)
-    a_pc, a_cp = nearest_indices_sampled(pred, cloud, k_cloud=3)
-    b_pc, b_cp = nearest_indices(pred, cloud, chunk_elements=50)  # many chunks
-    assert torch.equal(a_pc, b_pc) and torch.equal(a_cp, b_cp)
-    assert a_pc.shape == (5, 4, 10) and a_cp.shape == (5, 4, 30)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_indices_reach_the_brute_force_minima(dtype):
+    """Both directions: the distance at the returned index is the exact minimum (first index on exact ties)."""
+    pred, cloud, mask = scene(3, dtype, S=4, L=(5,), P1=9, P2=70)
+    # exact ties: repeated predicted points and cloud points on a coarse grid
+    pred = torch.round(pred * 4) / 4
+    cloud = torch.where(mask.unsqueeze(-1), torch.round(cloud * 4) / 4, cloud)
+    pred[..., 1, :] = pred[..., 0, :]
+    for block in (1 << 18, 7):
+        i_pc, i_cp, d2_cp = nearest_both_ways(pred, cloud, mask, block_elements=block)
+        d2 = (pred.unsqueeze(-2) - cloud.unsqueeze(-3)).square().sum(-1)
+        masked = torch.where(mask.unsqueeze(-2), d2, torch.inf)
+        has = mask.any(-1).expand(i_pc.shape[:-1])
+        got_pc = torch.gather(masked, -1, i_pc.unsqueeze(-1)).squeeze(-1)
+        assert torch.equal(got_pc[has], masked.amin(-1)[has])
+        assert (i_pc[~has] == 0).all()
+        assert torch.equal(torch.gather(d2, -2, i_cp.unsqueeze(-2)).squeeze(-2), d2.amin(-2))
+        assert torch.equal(d2_cp, d2.amin(-2))
+        assert torch.equal(i_cp, d2.min(-2).indices)  # same tie-breaking as min
+
+
+def test_chamfer_broadcasts_pred_without_sample_dim_and_cloud_per_sample():
+    pred, cloud, mask = scene(5, torch.float64, S=3, L=(2,), P1=6, P2=15)
+    one = pred[0]
+    torch.testing.assert_close(chamfer_distance(one, cloud, mask), brute_force(one, cloud, mask), rtol=1e-12, atol=0)
+    per_sample = cloud.expand(3, *cloud.shape).clone()
+    torch.testing.assert_close(chamfer_distance(pred, per_sample, mask), brute_force(pred, cloud, mask), rtol=1e-12,
+                               atol=0)
+
+
+def test_chamfer_gradient_and_hessian_by_finite_differences():
+    pred, cloud, mask = scene(7, torch.float64, S=2, L=(2,), P1=5, P2=11)
+    x = pred.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda p: chamfer_distance(p, cloud, mask), (x,), eps=1e-6, atol=1e-7)
+    assert torch.autograd.gradgradcheck(lambda p: chamfer_distance(p, cloud, mask), (x,), eps=1e-6, atol=1e-6)
+
+
+def test_point_cloud_target_and_theta_gradient_by_finite_differences():
+    """∇_z of the fast target and ∇_θ of the context log factor (the θ step with point-cloud context)."""
+    torch.manual_seed(0)
+    ts = TaskSet([fake_plate(s, steps=8) for s in range(2)], AnchorGraphBuilder.for_task("plate", 2),
+                 context="pointcloud", dtype=torch.float64, num_points=30)
+    cfg = ModelConfig(latent=8, num_blocks=1, repeats=1, decoder_hidden=8, sigma=0.1)
+    model = LTSGNS(ts.graphs.spec, cfg).to(torch.float64)
+    batch = next(ts.test_batches(3))
+    z = torch.randn(2, batch.num_tasks, cfg.z_dim, dtype=torch.float64, requires_grad=True)
+    f = model.target(batch)
+    assert torch.autograd.gradcheck(lambda z: f(z), (z,), eps=1e-6, atol=1e-5)
+    w = next(model.decoder.parameters())
+    w0 = w.detach().clone()
+
+    def loss_of(weight):
+        with torch.no_grad():
+            w.copy_(weight)
+        return model.log_likelihood(batch, z.detach()).sum()
+
+    loss = model.log_likelihood(batch, z.detach()).sum()
+    g, = torch.autograd.grad(loss, w)
+    direction = torch.randn_like(w0)
+    h = 1e-6
+    fd = (loss_of(w0 + h * direction) - loss_of(w0 - h * direction)) / (2 * h)
+    loss_of(w0)
+    torch.testing.assert_close((g * direction).sum(), fd, rtol=1e-5, atol=1e-6)
