@@ -8,10 +8,13 @@ Measured side by side in one run, on simulated trajectories and the paper-sized 
    one on the same batches.
 2. Test-time inference per task for 1 / 10 / 100 SEMTRUX iterations (plate, C = 10, mesh context).
 3. One target evaluation (log p̃ and ∇_z for K·N_c = 120 samples per task) with point-cloud context against
-   mesh context at the same C = 10 (plate), with the nearest-neighbour Chamfer of ``likelihood.py`` and
-   with the dense reference formula.
-4. A learned full tissue trajectory against the FEM simulator for the same trajectory: prediction alone, and
-   prediction + 100 SEMTRUX iterations (tissue-paper model; ``--quick`` times 10 iterations and scales by 10).
+   mesh context at the same C = 10 (plate), interleaved rounds, with the Chamfer of ``likelihood.py``
+   (``ltsgns_pyro.nearest``) and, without ``--quick``, the dense reference formula; a line
+   ``pointcloud_target_s=.. mesh_target_s=.. pointcloud_over_mesh=..``.
+4. A learned full tissue trajectory against the FEM simulator for the same trajectory, single thread both,
+   each after a warm-up: prediction alone (anchor graph + encoder + decoder + ProDMP), and prediction + 100
+   SEMTRUX iterations (tissue-paper model; ``--quick`` times 10 iterations and scales by 10). Ratios of CPU
+   time (``time.process_time``: a shared core does not inflate it), wall times beside them.
 
 Usage: ``python benchmarks/bench_train.py [--quick] [--threads N]``. Last line:
 ``train_ms_per_graph=X semtrux_share=Y infer100_s_per_task=Z learned_vs_fem=R learned_with_inference_vs_fem=Q``.
@@ -29,6 +32,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 from inference import CallableTarget  # noqa: E402
 from ltsgns_pyro import likelihood  # noqa: E402
@@ -97,7 +101,15 @@ def dense_chamfer(pred, cloud, mask=None):
     return d2.amin(-1).mean(-1) + d2.amin(-2).mean(-1)
 
 
-def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> tuple[float, float, float]:
+def _timed(fn) -> tuple[float, float]:
+    """``(wall_s, cpu_s)`` of one call; CPU time (``time.process_time``) is robust to other jobs on a shared core."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    fn()
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
+def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> float:
+    """One target evaluation (log p̃ and ∇_z) with mesh and point-cloud context, interleaved; CPU-time ratio."""
     cfg = preset("plate-paper")
     mesh = tasks_of(trajs, "plate", "mesh")
     pc = tasks_of(trajs, "plate", "pointcloud")
@@ -108,62 +120,86 @@ def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> tuple[
     sc = semtrux_config("SEMTRUX", 3, 8, 40)
     S = sc.num_components * sc.samples_per_component
     z = torch.randn(S, num_tasks, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    times = {}
-    variants = [("mesh", mesh, None), ("pointcloud", pc, None)] + ([("dense", pc, dense_chamfer)] if dense else [])
-    for name, ts, chamfer in variants:
-        batch = next(ts.test_batches(10, batch_size=num_tasks))
-        target = CallableTarget(model.target(batch, 0.01))
-        real = likelihood.chamfer_distance
-        import ltsgns_pyro.model as model_module
-
-        if chamfer is not None:
-            model_module.chamfer_log_factor.__globals__["chamfer_distance"] = chamfer
-        try:
-            target.log_density_and_grad(z)
-            ts_ = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                target.log_density_and_grad(z)
-                ts_.append(time.perf_counter() - t0)
-        finally:
-            model_module.chamfer_log_factor.__globals__["chamfer_distance"] = real
-        times[name] = statistics.median(ts_)
+    variants = {"mesh": (mesh, None), "pointcloud": (pc, None)}
+    if dense:
+        variants["dense"] = (pc, dense_chamfer)
+    targets = {name: CallableTarget(model.target(next(ts.test_batches(10, batch_size=num_tasks)), 0.01))
+               for name, (ts, _) in variants.items()}
+    glob = likelihood.chamfer_log_factor.__globals__
+    real = glob["chamfer_distance"]
+    wall: dict[str, list[float]] = {name: [] for name in variants}
+    cpu: dict[str, list[float]] = {name: [] for name in variants}
+    try:
+        for rep in range(repeats + 1):  # round 0 warms up; rounds alternate the variants
+            for name, (_, chamfer) in variants.items():
+                glob["chamfer_distance"] = chamfer or real
+                w, c = _timed(lambda: targets[name].log_density_and_grad(z))  # noqa: B023
+                if rep:
+                    wall[name].append(w)
+                    cpu[name].append(c)
+    finally:
+        glob["chamfer_distance"] = real
+    med = {name: statistics.median(v) for name, v in cpu.items()}
+    medw = {name: statistics.median(v) for name, v in wall.items()}
     msg = (
-        f"one target evaluation, plate, C = 10, {num_tasks} tasks x {S} samples: mesh {times['mesh']:.3f} s, "
-        f"point cloud {times['pointcloud']:.3f} s (ratio {times['pointcloud'] / times['mesh']:.2f})"
+        f"one target evaluation (log p and grad), plate, C = 10, {num_tasks} tasks x {S} samples, median of "
+        f"{repeats} interleaved rounds, CPU s (wall s): mesh {med['mesh']:.3f} ({medw['mesh']:.3f}), point cloud "
+        f"{med['pointcloud']:.3f} ({medw['pointcloud']:.3f}); point cloud / mesh {med['pointcloud'] / med['mesh']:.2f} "
+        f"(wall {medw['pointcloud'] / medw['mesh']:.2f})"
     )
     if dense:
-        msg += f", dense reference Chamfer {times['dense']:.3f} s (ratio {times['dense'] / times['mesh']:.2f})"
+        msg += f", dense reference Chamfer {med['dense']:.3f} (/ mesh {med['dense'] / med['mesh']:.2f})"
     print(msg)
-    return times["mesh"], times["pointcloud"], times.get("dense", float("nan"))
+    ratio = med["pointcloud"] / med["mesh"]
+    print(f"pointcloud_target_s={med['pointcloud']:.4f} mesh_target_s={med['mesh']:.4f} "
+          f"pointcloud_over_mesh={ratio:.2f}")
+    return ratio
 
 
 def bench_fem(quick: bool) -> tuple[float, float]:
-    t0 = time.perf_counter()
-    tr = generate_tissue(11)
-    fem_s = time.perf_counter() - t0
-    ts = tasks_of([tr, generate_tissue(12)], "tissue")
+    """Learned full tissue trajectory vs the FEM simulator for the same trajectory (single thread both).
+
+    FEM: ``generate_tissue`` at its default sub-steps with BLAS limited to one thread (as data generation runs),
+    after a warm-up run of 2 steps. Learned: anchor graph + encoder + decoder + ProDMP for all 101 frames (one
+    z), after a warm-up call, median of repeated calls. Ratios use CPU time (``time.process_time``), which a
+    shared core does not inflate; wall times are printed beside them.
+    """
+    out = []
+    with threadpool_limits(limits=1, user_api="blas"):
+        generate_tissue(11, num_steps=2)  # warm-up
+        fem_w, fem_c = _timed(lambda: out.append(generate_tissue(11)))
+        second = out[0] if quick else generate_tissue(12)  # the task set's normalisation needs two trajectories
+    ts = tasks_of([out[0], second], "tissue")
     cfg = preset("tissue-paper")
     torch.manual_seed(0)
     model = build_model(ts, cfg)
     for p in model.parameters():
         p.requires_grad_(False)
-    batch = next(ts.test_batches(10, batch_size=1))
     z = torch.zeros(1, 8)
-    with torch.no_grad():
-        model.predict(batch, z)
-        t0 = time.perf_counter()
-        model.predict(batch, z)
-        pred_s = time.perf_counter() - t0
+
+    def learned() -> None:
+        ts._graphs.clear()  # the anchor graph is part of the prediction
+        batch = ts.make_batch([0], [0], np.zeros((1, 0), dtype=np.int64), "test")
+        with torch.inference_mode():
+            model.predict(batch, z)
+
+    learned()
+    runs = [_timed(learned) for _ in range(5 if quick else 15)]
+    pred_w = statistics.median(r[0] for r in runs)
+    pred_c = statistics.median(r[1] for r in runs)
+    batch = next(ts.test_batches(10, batch_size=1))
     n = 10 if quick else 100
     pred = make_predictor(model, len(ts), replace(cfg, eval=replace(cfg.eval, samples_per_component=40)), 0, iters=n)
-    inf_s = pred.infer(batch) * (100 / n)
+    pred.infer(batch)  # warm-up
+    inf_w, inf_c = _timed(lambda: pred.infer(batch))
+    inf_w, inf_c = inf_w * (100 / n), inf_c * (100 / n)
     print(
-        f"tissue trajectory ({tr.num_steps} steps, {tr.mesh_pos.shape[1]} nodes): FEM {fem_s:.2f} s, learned "
-        f"prediction {1e3 * pred_s:.1f} ms ({fem_s / pred_s:.0f}x), prediction + 100 SEMTRUX iterations "
-        f"{inf_s + pred_s:.2f} s ({fem_s / (inf_s + pred_s):.2f}x)" + (" [10 iterations timed, x10]" if quick else "")
+        f"tissue trajectory ({ts.num_steps} steps, {batch.anchor_pos.shape[1]} nodes), CPU s (wall s): FEM "
+        f"{fem_c:.2f} ({fem_w:.2f}), learned prediction {1e3 * pred_c:.1f} ms ({1e3 * pred_w:.1f} ms): "
+        f"{fem_c / pred_c:.0f}x (wall {fem_w / pred_w:.0f}x); prediction + 100 SEMTRUX iterations "
+        f"{inf_c + pred_c:.2f} s: {fem_c / (inf_c + pred_c):.2f}x" + (" [10 iterations timed, x10]" if quick else "")
     )
-    return fem_s / pred_s, fem_s / (inf_s + pred_s)
+    return fem_c / pred_c, fem_c / (inf_c + pred_c)
 
 
 def main() -> None:
@@ -180,7 +216,7 @@ def main() -> None:
     infer100 = inf[100] if 100 in inf else 10 * inf[10]
     if args.quick:
         print(f"infer100 estimated as 10 x the 10-iteration time: {infer100:.3f} s/task")
-    bench_pointcloud(trajs, 2 if args.quick else 8, 1 if args.quick else 3, dense=not args.quick)
+    bench_pointcloud(trajs, 2 if args.quick else 8, 3 if args.quick else 5, dense=not args.quick)
     lv, lvi = bench_fem(args.quick)
     print(f"machine: {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, load {os.getloadavg()[0]:.1f}")
     print(

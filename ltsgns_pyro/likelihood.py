@@ -12,7 +12,7 @@ import math
 
 import torch
 
-from ltsgns_pyro.nearest import nearest_both_ways
+from ltsgns_pyro.nearest import nearest_both_ways, nearest_both_ways_sampled
 
 
 def gaussian_log_likelihood(pred: torch.Tensor, target: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -28,12 +28,27 @@ def _gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(src, -2, idx.unsqueeze(-1).expand(*idx.shape, points.shape[-1]))
 
 
+def _nearest(
+    pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Both-way nearest indices: the sample-mean candidate search when ``pred`` is ``[S, *L, P1, D]`` with S > 1
+    samples sharing ``cloud [*L, P2, D]``, else the blocked dense search (``ltsgns_pyro.nearest``)."""
+    lead = cloud.shape[:-2]
+    if pred.dim() == cloud.dim() + 1 and pred.shape[0] > 1 and pred.shape[1:-2] == lead:
+        S, P1, D, P2 = pred.shape[0], pred.shape[-2], pred.shape[-1], cloud.shape[-2]
+        m = None if mask is None else mask.expand(*lead, P2).reshape(-1, P2)
+        out = nearest_both_ways_sampled(pred.reshape(S, -1, P1, D), cloud.reshape(-1, P2, D), m)
+        return tuple(t.reshape(S, *lead, t.shape[-1]) for t in out)  # type: ignore[return-value]
+    return nearest_both_ways(pred, cloud, mask)
+
+
 def chamfer_distance(pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Two-way mean squared nearest-neighbour distance (SPEC §5).
 
-    The nearest neighbours are found without gradient (:func:`ltsgns_pyro.nearest.nearest_both_ways`, one
-    blocked distance matrix for both directions); the squared distances to them are then recomputed with
-    gradient, which is exactly the gradient of the ``min`` (away from ties).
+    The nearest neighbours are found exactly and without gradient (``ltsgns_pyro.nearest``: candidates around
+    the sample mean with a triangle-inequality certificate, or one blocked distance matrix for both
+    directions); the squared distances to them are then recomputed with gradient, which is exactly the
+    gradient of the ``min`` (away from ties).
 
     Args:
         pred: ``[..., P1, D]`` predicted surface points.
@@ -45,7 +60,7 @@ def chamfer_distance(pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor
     """
     if mask is not None and bool(mask.all()):
         mask = None
-    idx_pc, idx_cp, d2_cp = nearest_both_ways(pred, cloud, mask)
+    idx_pc, idx_cp, d2_cp = _nearest(pred, cloud, mask)
     pred_to_cloud = (pred - _gather(cloud, idx_pc)).square().sum(-1)  # [*lead, P1]
     cloud_to_pred = _cloud_to_pred(pred, cloud, idx_cp, d2_cp, mask)  # [*lead]: sum over the real points
     if mask is None:

@@ -77,3 +77,115 @@ def nearest_both_ways(
         if real is not None:
             idx_pc.masked_fill_(~real.any(-1)[rows_c].unsqueeze(-1), 0)
     return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)
+
+
+CANDIDATES_TO_CLOUD = 48  # cloud points searched per predicted point (around the sample mean)
+CANDIDATES_TO_PRED = 4  # predicted points searched per cloud point (around the sample mean)
+SPREAD_FRACTION = 0.05  # above this share of predicted points farther than ρ/2 from the mean: dense search
+
+
+def _planes(x: torch.Tensor) -> torch.Tensor:
+    """``[..., P, D]`` -> contiguous coordinate planes ``[D, ..., P]``."""
+    return x.movedim(-1, 0).contiguous()
+
+
+def _sq_planes(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
+    """``Σ_d (a_d − b_d)²`` over coordinate planes (broadcast), the arithmetic of ``(a − b).square().sum(-1)``."""
+    out = None
+    for x, y in zip(a, b, strict=True):
+        diff = (x - y).square_()
+        out = diff if out is None else out.add_(diff)
+    return out
+
+
+def _exhaustive(
+    query: torch.Tensor, points: torch.Tensor, rows: torch.Tensor, real: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Brute-force nearest of ``query [n, D]`` among ``points[rows] [n, P, D]`` (real where ``real[rows]``), in
+    blocks (each block gathers only its own rows)."""
+    n, P = query.shape[0], points.shape[-2]
+    vals = torch.empty(n, dtype=query.dtype, device=query.device)
+    idx = torch.empty(n, dtype=torch.long, device=query.device)
+    step = max(1, BLOCK_ELEMENTS // max(P, 1))
+    for i in range(0, n, step):
+        r = rows[i : i + step]
+        d2 = _sq_planes(list(query[i : i + step].unsqueeze(1).unbind(-1)), list(points[r].unbind(-1)))
+        if real is not None:
+            d2.masked_fill_(~real[r], torch.inf)
+        vals[i : i + step], idx[i : i + step] = d2.min(-1)
+    return vals, idx
+
+
+def nearest_both_ways_sampled(
+    pred: torch.Tensor,
+    cloud: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    k_cloud: int = CANDIDATES_TO_CLOUD,
+    k_pred: int = CANDIDATES_TO_PRED,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`nearest_both_ways` for ``pred [S, L, P1, D]`` (S samples) against shared clouds ``cloud [L, P2, D]``.
+
+    Exact, and cheap when the samples lie close together: candidates are found once for the sample mean
+    ``m`` (the ``k_cloud`` cloud points nearest to ``m_j``; the ``k_pred`` mean points nearest to each cloud
+    point). With ``ρ`` the distance from the mean to the first point that is not a candidate and ``δ`` how
+    far a sample's point lies from the mean, every non-candidate is at least ``ρ − δ`` away (triangle
+    inequality); a query whose best candidate is not closer than that by a rounding margin is searched
+    exhaustively. Where for more than :data:`SPREAD_FRACTION` of the predicted points ``2δ`` exceeds the slack
+    ``ρ − |m_j − nearest cloud point|`` (wide samples, e.g. from the prior: many certificates would fail) the dense
+    :func:`nearest_both_ways` is used instead. Returns the same as :func:`nearest_both_ways` (on exact ties
+    any of the tied indices).
+    """
+    if 0 in pred.shape or 0 in cloud.shape:
+        return nearest_both_ways(pred, cloud, mask)
+    with torch.no_grad():
+        p, c = pred.detach().contiguous(), cloud.detach().to(pred.dtype)
+        S, L, P1, D = p.shape
+        P2 = c.shape[-2]
+        real = None if mask is None else mask.to(torch.bool).expand(L, P2)
+        ref = p.mean(0)  # [L, P1, D]
+        c_abs = c.abs() if real is None else torch.where(real.unsqueeze(-1), c.abs(), 0)
+        scale = torch.maximum(p.abs().amax(), c_abs.amax())
+        tol = 64 * torch.finfo(p.dtype).eps * (1 + scale)
+        pp, cp, rp = _planes(p), _planes(c), _planes(ref)  # [D, S, L, P1], [D, L, P2], [D, L, P1]
+        d_ref = _sq_planes(list(rp.unsqueeze(-1)), list(cp.unsqueeze(-2)))  # [L, P1, P2]
+        delta = _sq_planes(list(pp), list(rp.unsqueeze(1))).sqrt_()  # [S, L, P1]
+
+        # predicted point -> cloud
+        d_m = d_ref if real is None else d_ref.masked_fill(~real.unsqueeze(-2), torch.inf)
+        k = min(k_cloud, P2)
+        top = torch.topk(d_m, min(k + 1, P2), dim=-1, largest=False, sorted=True)
+        cand, valid = top.indices[..., :k], torch.isfinite(top.values[..., :k])  # [L, P1, k]
+        rho = top.values[..., k].sqrt() if P2 > k else torch.full((L, P1), torch.inf, dtype=p.dtype)
+        slack = rho - top.values[..., 0].sqrt()  # how much farther the first non-candidate is than the nearest
+        if (2 * delta > slack).to(p.dtype).mean() > SPREAD_FRACTION:  # samples too spread: many would fail
+            return nearest_both_ways(pred, cloud, mask)
+        cc = torch.gather(cp.unsqueeze(2).expand(D, L, P1, P2), 3, cand.unsqueeze(0).expand(D, -1, -1, -1))
+        d2 = _sq_planes(list(pp.unsqueeze(-1)), list(cc.unsqueeze(1)))  # [S, L, P1, k]
+        d2.masked_fill_(~valid, torch.inf)
+        best, arg = d2.min(-1)
+        idx_pc = torch.gather(cand.expand(S, L, P1, k), -1, arg.unsqueeze(-1)).squeeze(-1)
+        has = torch.ones(L, dtype=torch.bool) if real is None else real.any(-1)
+        bad = (best.sqrt() > rho - delta - tol) & has[:, None]
+        if bad.any():
+            s_i, l_i, j_i = bad.nonzero(as_tuple=True)
+            idx_pc[s_i, l_i, j_i] = _exhaustive(p[s_i, l_i, j_i], c, l_i, real)[1]
+        idx_pc.masked_fill_(~has[:, None], 0)
+
+        # cloud point -> prediction
+        k = min(k_pred, P1)
+        top = torch.topk(d_ref.transpose(-1, -2), min(k + 1, P1), dim=-1, largest=False, sorted=True)
+        cand = top.indices[..., :k]  # [L, P2, k]
+        rho = top.values[..., k].sqrt() if P1 > k else torch.full((L, P2), torch.inf, dtype=p.dtype)
+        pc = torch.gather(pp, 3, cand.reshape(1, 1, L, -1).expand(D, S, L, -1)).view(D, S, L, P2, k)
+        d2 = _sq_planes(list(cp.unsqueeze(-1).unsqueeze(1)), list(pc))  # [S, L, P2, k]
+        d2_cp, arg = d2.min(-1)
+        idx_cp = torch.gather(cand.expand(S, L, P2, k), -1, arg.unsqueeze(-1)).squeeze(-1)
+        spread = delta.amax(-1, keepdim=True)  # [S, L, 1]: the largest deviation of any predicted point
+        bad = d2_cp.sqrt() > rho - spread - tol
+        if real is not None:
+            bad &= real
+        if bad.any():
+            s_i, l_i, q_i = bad.nonzero(as_tuple=True)
+            d2_cp[s_i, l_i, q_i], idx_cp[s_i, l_i, q_i] = _exhaustive(c[l_i, q_i], p.view(S * L, P1, D), s_i * L + l_i,
+                                                                      None)
+    return idx_pc, idx_cp, d2_cp

@@ -126,3 +126,45 @@ def test_point_cloud_target_and_theta_gradient_by_finite_differences():
     fd = (loss_of(w0 + h * direction) - loss_of(w0 - h * direction)) / (2 * h)
     loss_of(w0)
     torch.testing.assert_close((g * direction).sum(), fd, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("spread", [0.0, 0.003, 0.05, 3.0])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sampled_search_equals_brute_force(spread, dtype, dim, monkeypatch):
+    """Candidates around the sample mean + certificate + exhaustive fallback, and the switch to the dense search
+    for wide samples (also forced off, so the fallback runs): the distances at the indices are the brute-force
+    minima."""
+    import ltsgns_pyro.nearest as nearest
+
+    pred, cloud, mask = scene(int(spread * 100) + dim, dtype, dim, spread=spread, S=5, L=(6,), P1=10, P2=60)
+    calls = {"dense": 0, "fallback": 0}
+    dense, exhaustive = nearest.nearest_both_ways, nearest._exhaustive
+
+    def count(name, fn):
+        def wrapped(*a, **k):
+            calls[name] += 1
+            return fn(*a, **k)
+        return wrapped
+
+    monkeypatch.setattr(nearest, "nearest_both_ways", count("dense", dense))
+    monkeypatch.setattr(nearest, "_exhaustive", count("fallback", exhaustive))
+    d2 = (pred.unsqueeze(-2) - cloud.unsqueeze(-3)).square().sum(-1)
+    masked = torch.where(mask.unsqueeze(-2), d2, torch.inf)
+    for force in (False, True):
+        monkeypatch.setattr(nearest, "SPREAD_FRACTION", 2.0 if force else 0.05)
+        for k_cloud, k_pred in ((4, 2), (60, 10), (8, 3)):
+            i_pc, i_cp, d2_cp = nearest.nearest_both_ways_sampled(pred, cloud, mask, k_cloud=k_cloud, k_pred=k_pred)
+            has = mask.any(-1).expand(i_pc.shape[:-1])
+            got_pc = torch.gather(masked, -1, i_pc.unsqueeze(-1)).squeeze(-1)
+            assert torch.equal(got_pc[has], masked.amin(-1)[has])
+            assert (i_pc[~has] == 0).all()
+            real = mask.expand(d2_cp.shape)
+            assert torch.equal(d2_cp[real], d2.amin(-2)[real])
+            assert torch.equal(torch.gather(d2, -2, i_cp.unsqueeze(-2)).squeeze(-2)[real], d2.amin(-2)[real])
+        if not force and spread == 0.0:
+            assert calls["dense"] == 0  # identical samples: always the candidate search
+        if not force and spread == 3.0:
+            assert calls["dense"] > 0  # wide samples: the dense search
+    if spread >= 0.05:
+        assert calls["fallback"] > 0  # the certificate failed somewhere and the exhaustive search ran
