@@ -9,8 +9,9 @@ Measured side by side in one run, on simulated trajectories and the paper-sized 
 2. Test-time inference per task for 1 / 10 / 100 SEMTRUX iterations (plate, C = 10, mesh context).
 3. One target evaluation (log p̃ and ∇_z for K·N_c = 120 samples per task) with point-cloud context against
    mesh context at the same C = 10 (plate), interleaved rounds, with the Chamfer of ``likelihood.py``
-   (``ltsgns_pyro.nearest``) and, without ``--quick``, the dense reference formula; a line
-   ``pointcloud_target_s=.. mesh_target_s=.. pointcloud_over_mesh=..``.
+   (``ltsgns_pyro.nearest``) with z from the prior and with posterior-like z (concentrated, spread 0.01)
+   and, without ``--quick``, the dense reference formula; a line ``pointcloud_target_s=.. mesh_target_s=..
+   pointcloud_over_mesh=.. pointcloud_posterior_over_mesh=..``.
 4. A learned full tissue trajectory against the FEM simulator for the same trajectory, single thread both,
    each after a warm-up: prediction alone (anchor graph + encoder + decoder + ProDMP), and prediction + 100
    SEMTRUX iterations (tissue-paper model; ``--quick`` times 10 iterations and scales by 10). Ratios of CPU
@@ -120,20 +121,22 @@ def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> float:
     sc = semtrux_config("SEMTRUX", 3, 8, 40)
     S = sc.num_components * sc.samples_per_component
     z = torch.randn(S, num_tasks, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    variants = {"mesh": (mesh, None), "pointcloud": (pc, None)}
+    # posterior-like samples: z concentrated around one point (the sample-mean candidate search certifies them)
+    z_post = z[:1] + 0.01 * torch.randn(z.shape, dtype=z.dtype, generator=torch.Generator().manual_seed(1))
+    variants = {"mesh": (mesh, None, z), "pointcloud": (pc, None, z), "pointcloud_post": (pc, None, z_post)}
     if dense:
-        variants["dense"] = (pc, dense_chamfer)
+        variants["dense"] = (pc, dense_chamfer, z)
     targets = {name: CallableTarget(model.target(next(ts.test_batches(10, batch_size=num_tasks)), 0.01))
-               for name, (ts, _) in variants.items()}
+               for name, (ts, _, _) in variants.items()}
     glob = likelihood.chamfer_log_factor.__globals__
     real = glob["chamfer_distance"]
     wall: dict[str, list[float]] = {name: [] for name in variants}
     cpu: dict[str, list[float]] = {name: [] for name in variants}
     try:
         for rep in range(repeats + 1):  # round 0 warms up; rounds alternate the variants
-            for name, (_, chamfer) in variants.items():
+            for name, (_, chamfer, zz) in variants.items():
                 glob["chamfer_distance"] = chamfer or real
-                w, c = _timed(lambda: targets[name].log_density_and_grad(z))  # noqa: B023
+                w, c = _timed(lambda: targets[name].log_density_and_grad(zz))  # noqa: B023
                 if rep:
                     wall[name].append(w)
                     cpu[name].append(c)
@@ -145,14 +148,15 @@ def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> float:
         f"one target evaluation (log p and grad), plate, C = 10, {num_tasks} tasks x {S} samples, median of "
         f"{repeats} interleaved rounds, CPU s (wall s): mesh {med['mesh']:.3f} ({medw['mesh']:.3f}), point cloud "
         f"{med['pointcloud']:.3f} ({medw['pointcloud']:.3f}); point cloud / mesh {med['pointcloud'] / med['mesh']:.2f} "
-        f"(wall {medw['pointcloud'] / medw['mesh']:.2f})"
+        f"(wall {medw['pointcloud'] / medw['mesh']:.2f}); point cloud with posterior-like z (spread 0.01) "
+        f"{med['pointcloud_post']:.3f} (/ mesh {med['pointcloud_post'] / med['mesh']:.2f})"
     )
     if dense:
         msg += f", dense reference Chamfer {med['dense']:.3f} (/ mesh {med['dense'] / med['mesh']:.2f})"
     print(msg)
     ratio = med["pointcloud"] / med["mesh"]
     print(f"pointcloud_target_s={med['pointcloud']:.4f} mesh_target_s={med['mesh']:.4f} "
-          f"pointcloud_over_mesh={ratio:.2f}")
+          f"pointcloud_over_mesh={ratio:.2f} pointcloud_posterior_over_mesh={med['pointcloud_post'] / med['mesh']:.2f}")
     return ratio
 
 

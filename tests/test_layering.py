@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 _BELOW_MODELS = {
     "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "data", "viz", "families", "scenes", "likelihood",
-    "seeding",
+    "nearest", "seeding",
 }
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
@@ -20,13 +20,14 @@ ALLOWED = {
     "data": {"families", "scenes", "seeding"},
     "viz": set(),
     "nn": set(),
-    "likelihood": set(),
+    "nearest": set(),
+    "likelihood": {"nearest"},
     "graph": {"families", "scenes"},
     "tasks": {"graph", "data", "families", "scenes", "seeding"},
     "lazy_tasks": {"tasks", "graph", "data", "families", "scenes", "seeding"},
     "loader": {"lazy_tasks", "tasks", "graph", "data", "families", "scenes", "seeding"},
-    "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
-    "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "seeding"},
+    "model": {"tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "nearest", "seeding"},
+    "baselines": {"model", "tasks", "nn", "graph", "data", "families", "scenes", "likelihood", "nearest", "seeding"},
     "evaluate": {"baselines", *_BELOW_MODELS},
     "train": {"evaluate", "baselines", *_BELOW_MODELS},
     "experiment": {"train", "evaluate", "baselines", *_BELOW_MODELS},
