@@ -155,7 +155,7 @@ def nearest_both_ways_sampled(
         k = min(k_cloud, P2)
         top = torch.topk(d_m, min(k + 1, P2), dim=-1, largest=False, sorted=True)
         cand, valid = top.indices[..., :k], torch.isfinite(top.values[..., :k])  # [L, P1, k]
-        rho = top.values[..., k].sqrt() if P2 > k else torch.full((L, P1), torch.inf, dtype=p.dtype)
+        rho = top.values[..., k].sqrt() if P2 > k else torch.full((L, P1), torch.inf, dtype=p.dtype, device=p.device)
         slack = rho - top.values[..., 0].sqrt()  # how much farther the first non-candidate is than the nearest
         if (2 * delta > slack).to(p.dtype).mean() > SPREAD_FRACTION:  # samples too spread: many would fail
             return nearest_both_ways(pred, cloud, mask)
@@ -164,7 +164,7 @@ def nearest_both_ways_sampled(
         d2.masked_fill_(~valid, torch.inf)
         best, arg = d2.min(-1)
         idx_pc = torch.gather(cand.expand(S, L, P1, k), -1, arg.unsqueeze(-1)).squeeze(-1)
-        has = torch.ones(L, dtype=torch.bool) if real is None else real.any(-1)
+        has = torch.ones(L, dtype=torch.bool, device=p.device) if real is None else real.any(-1)
         bad = (best.sqrt() > rho - delta - tol) & has[:, None]
         if bad.any():
             s_i, l_i, j_i = bad.nonzero(as_tuple=True)
@@ -175,7 +175,7 @@ def nearest_both_ways_sampled(
         k = min(k_pred, P1)
         top = torch.topk(d_ref.transpose(-1, -2), min(k + 1, P1), dim=-1, largest=False, sorted=True)
         cand = top.indices[..., :k]  # [L, P2, k]
-        rho = top.values[..., k].sqrt() if P1 > k else torch.full((L, P2), torch.inf, dtype=p.dtype)
+        rho = top.values[..., k].sqrt() if P1 > k else torch.full((L, P2), torch.inf, dtype=p.dtype, device=p.device)
         pc = torch.gather(pp, 3, cand.reshape(1, 1, L, -1).expand(D, S, L, -1)).view(D, S, L, P2, k)
         d2 = _sq_planes(list(cp.unsqueeze(-1).unsqueeze(1)), list(pc))  # [S, L, P2, k]
         d2_cp, arg = d2.min(-1)
