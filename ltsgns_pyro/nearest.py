@@ -1,0 +1,191 @@
+"""Exact nearest neighbours between predicted surface points and point clouds, both ways (SPEC §5, Chamfer).
+
+The Chamfer term needs, for every sample of z and every context frame, the nearest cloud point of each
+predicted surface point and the nearest predicted point of each cloud point. Both come from **one** squared
+distance matrix per (sample, frame), computed by direct differences coordinate by coordinate (the same
+arithmetic as ``(a - b).square().sum(-1)``; no ``|a|² + |b|² − 2a·b`` cancellation) in blocks of rows sized to
+stay in a core's cache, in the working dtype; the clouds are shared by all samples (never copied per sample)
+and the ``[..., P1, P2]`` matrix of all samples is never materialised. Everything runs without gradient;
+:func:`ltsgns_pyro.likelihood.chamfer_distance` recomputes the distances at these indices with gradient.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+BLOCK_ELEMENTS = 1 << 18  # distance-matrix entries per block (1 MiB in float32: fits a core's L2 cache)
+
+
+def _row_map(shape: torch.Size, lead: torch.Size) -> torch.Tensor:
+    """Flat row of a tensor with leading ``shape`` for every position of the broadcast ``lead`` -> ``[prod(lead)]``."""
+    n = math.prod(shape)
+    rows = torch.arange(n).reshape(shape) if n else torch.zeros(shape, dtype=torch.long)
+    return rows.expand(lead).reshape(-1)
+
+
+def nearest_both_ways(
+    pred: torch.Tensor,
+    cloud: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    block_elements: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Nearest-neighbour indices of ``pred [..., P1, D]`` against ``cloud [..., P2, D]`` (leading dims broadcast).
+
+    Args:
+        pred: predicted points.
+        cloud: observed points, real where ``mask [..., P2]`` (cloud's leading shape; default all real).
+        block_elements: distance entries per block of rows (default :data:`BLOCK_ELEMENTS`).
+
+    Returns:
+        ``idx_pc [*lead, P1]``: the nearest real cloud point of every predicted point (0 for a cloud without a
+        real point) and ``idx_cp [*lead, P2]``: the nearest predicted point of every cloud point (padded cloud
+        points included), ``lead`` the broadcast leading shape; the first index on exact ties, like ``min``;
+        and ``d2_cp [*lead, P2]``, the squared distance of every cloud point to its nearest predicted point.
+    """
+    lead = torch.broadcast_shapes(pred.shape[:-2], cloud.shape[:-2])
+    P1, D = pred.shape[-2:]
+    P2 = cloud.shape[-2]
+    n = math.prod(lead)
+    idx_pc = torch.zeros(n, P1, dtype=torch.long, device=pred.device)
+    idx_cp = torch.zeros(n, P2, dtype=torch.long, device=pred.device)
+    d2_cp = torch.zeros(n, P2, dtype=pred.dtype, device=pred.device)
+    if n == 0 or P1 == 0 or P2 == 0:
+        return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)
+    with torch.no_grad():
+        # coordinate planes [D, rows, P]: each block reads contiguous rows of one coordinate
+        pp = pred.detach().reshape(-1, P1, D).permute(2, 0, 1).contiguous()
+        cc = cloud.detach().reshape(-1, P2, D).to(pp.dtype).permute(2, 0, 1).contiguous()
+        rows_p = _row_map(pred.shape[:-2], lead).to(pred.device)
+        rows_c = _row_map(cloud.shape[:-2], lead).to(pred.device)
+        real = None
+        if mask is not None:
+            real = mask.to(torch.bool).expand(*cloud.shape[:-1]).reshape(-1, P2)
+        step = max(1, (block_elements or BLOCK_ELEMENTS) // (P1 * P2))
+        for i in range(0, n, step):
+            rp, rc = rows_p[i : i + step], rows_c[i : i + step]
+            d2 = None
+            for k in range(D):
+                diff = pp[k, rp].unsqueeze(-1) - cc[k, rc].unsqueeze(-2)  # [rows, P1, P2]
+                diff.square_()
+                d2 = diff if d2 is None else d2.add_(diff)
+            d2_cp[i : i + step], idx_cp[i : i + step] = d2.min(-2)
+            if real is not None:
+                d2.masked_fill_(~real[rc].unsqueeze(-2), torch.inf)
+            idx_pc[i : i + step] = d2.min(-1).indices
+        if real is not None:
+            idx_pc.masked_fill_(~real.any(-1)[rows_c].unsqueeze(-1), 0)
+    return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)
+
+
+CANDIDATES_TO_CLOUD = 48  # cloud points searched per predicted point (around the sample mean)
+CANDIDATES_TO_PRED = 4  # predicted points searched per cloud point (around the sample mean)
+SPREAD_FRACTION = 0.05  # above this share of predicted points farther than ρ/2 from the mean: dense search
+
+
+def _planes(x: torch.Tensor) -> torch.Tensor:
+    """``[..., P, D]`` -> contiguous coordinate planes ``[D, ..., P]``."""
+    return x.movedim(-1, 0).contiguous()
+
+
+def _sq_planes(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
+    """``Σ_d (a_d − b_d)²`` over coordinate planes (broadcast), the arithmetic of ``(a − b).square().sum(-1)``."""
+    out = None
+    for x, y in zip(a, b, strict=True):
+        diff = (x - y).square_()
+        out = diff if out is None else out.add_(diff)
+    return out
+
+
+def _exhaustive(
+    query: torch.Tensor, points: torch.Tensor, rows: torch.Tensor, real: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Brute-force nearest of ``query [n, D]`` among ``points[rows] [n, P, D]`` (real where ``real[rows]``), in
+    blocks (each block gathers only its own rows)."""
+    n, P = query.shape[0], points.shape[-2]
+    vals = torch.empty(n, dtype=query.dtype, device=query.device)
+    idx = torch.empty(n, dtype=torch.long, device=query.device)
+    step = max(1, BLOCK_ELEMENTS // max(P, 1))
+    for i in range(0, n, step):
+        r = rows[i : i + step]
+        d2 = _sq_planes(list(query[i : i + step].unsqueeze(1).unbind(-1)), list(points[r].unbind(-1)))
+        if real is not None:
+            d2.masked_fill_(~real[r], torch.inf)
+        vals[i : i + step], idx[i : i + step] = d2.min(-1)
+    return vals, idx
+
+
+def nearest_both_ways_sampled(
+    pred: torch.Tensor,
+    cloud: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    k_cloud: int = CANDIDATES_TO_CLOUD,
+    k_pred: int = CANDIDATES_TO_PRED,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`nearest_both_ways` for ``pred [S, L, P1, D]`` (S samples) against shared clouds ``cloud [L, P2, D]``.
+
+    Exact, and cheap when the samples lie close together: candidates are found once for the sample mean
+    ``m`` (the ``k_cloud`` cloud points nearest to ``m_j``; the ``k_pred`` mean points nearest to each cloud
+    point). With ``ρ`` the distance from the mean to the first point that is not a candidate and ``δ`` how
+    far a sample's point lies from the mean, every non-candidate is at least ``ρ − δ`` away (triangle
+    inequality); a query whose best candidate is not closer than that by a rounding margin is searched
+    exhaustively. Where for more than :data:`SPREAD_FRACTION` of the predicted points ``2δ`` exceeds the slack
+    ``ρ − |m_j − nearest cloud point|`` (wide samples, e.g. from the prior: many certificates would fail) the dense
+    :func:`nearest_both_ways` is used instead. Returns the same as :func:`nearest_both_ways` (on exact ties
+    any of the tied indices).
+    """
+    if 0 in pred.shape or 0 in cloud.shape:
+        return nearest_both_ways(pred, cloud, mask)
+    with torch.no_grad():
+        p, c = pred.detach().contiguous(), cloud.detach().to(pred.dtype)
+        S, L, P1, D = p.shape
+        P2 = c.shape[-2]
+        real = None if mask is None else mask.to(torch.bool).expand(L, P2)
+        ref = p.mean(0)  # [L, P1, D]
+        c_abs = c.abs() if real is None else torch.where(real.unsqueeze(-1), c.abs(), 0)
+        scale = torch.maximum(p.abs().amax(), c_abs.amax())
+        tol = 64 * torch.finfo(p.dtype).eps * (1 + scale)
+        pp, cp, rp = _planes(p), _planes(c), _planes(ref)  # [D, S, L, P1], [D, L, P2], [D, L, P1]
+        d_ref = _sq_planes(list(rp.unsqueeze(-1)), list(cp.unsqueeze(-2)))  # [L, P1, P2]
+        delta = _sq_planes(list(pp), list(rp.unsqueeze(1))).sqrt_()  # [S, L, P1]
+
+        # predicted point -> cloud
+        d_m = d_ref if real is None else d_ref.masked_fill(~real.unsqueeze(-2), torch.inf)
+        k = min(k_cloud, P2)
+        top = torch.topk(d_m, min(k + 1, P2), dim=-1, largest=False, sorted=True)
+        cand, valid = top.indices[..., :k], torch.isfinite(top.values[..., :k])  # [L, P1, k]
+        rho = top.values[..., k].sqrt() if P2 > k else torch.full((L, P1), torch.inf, dtype=p.dtype, device=p.device)
+        slack = rho - top.values[..., 0].sqrt()  # how much farther the first non-candidate is than the nearest
+        if (2 * delta > slack).to(p.dtype).mean() > SPREAD_FRACTION:  # samples too spread: many would fail
+            return nearest_both_ways(pred, cloud, mask)
+        cc = torch.gather(cp.unsqueeze(2).expand(D, L, P1, P2), 3, cand.unsqueeze(0).expand(D, -1, -1, -1))
+        d2 = _sq_planes(list(pp.unsqueeze(-1)), list(cc.unsqueeze(1)))  # [S, L, P1, k]
+        d2.masked_fill_(~valid, torch.inf)
+        best, arg = d2.min(-1)
+        idx_pc = torch.gather(cand.expand(S, L, P1, k), -1, arg.unsqueeze(-1)).squeeze(-1)
+        has = torch.ones(L, dtype=torch.bool, device=p.device) if real is None else real.any(-1)
+        bad = (best.sqrt() > rho - delta - tol) & has[:, None]
+        if bad.any():
+            s_i, l_i, j_i = bad.nonzero(as_tuple=True)
+            idx_pc[s_i, l_i, j_i] = _exhaustive(p[s_i, l_i, j_i], c, l_i, real)[1]
+        idx_pc.masked_fill_(~has[:, None], 0)
+
+        # cloud point -> prediction
+        k = min(k_pred, P1)
+        top = torch.topk(d_ref.transpose(-1, -2), min(k + 1, P1), dim=-1, largest=False, sorted=True)
+        cand = top.indices[..., :k]  # [L, P2, k]
+        rho = top.values[..., k].sqrt() if P1 > k else torch.full((L, P2), torch.inf, dtype=p.dtype, device=p.device)
+        pc = torch.gather(pp, 3, cand.reshape(1, 1, L, -1).expand(D, S, L, -1)).view(D, S, L, P2, k)
+        d2 = _sq_planes(list(cp.unsqueeze(-1).unsqueeze(1)), list(pc))  # [S, L, P2, k]
+        d2_cp, arg = d2.min(-1)
+        idx_cp = torch.gather(cand.expand(S, L, P2, k), -1, arg.unsqueeze(-1)).squeeze(-1)
+        spread = delta.amax(-1, keepdim=True)  # [S, L, 1]: the largest deviation of any predicted point
+        bad = d2_cp.sqrt() > rho - spread - tol
+        if real is not None:
+            bad &= real
+        if bad.any():
+            s_i, l_i, q_i = bad.nonzero(as_tuple=True)
+            d2_cp[s_i, l_i, q_i], idx_cp[s_i, l_i, q_i] = _exhaustive(c[l_i, q_i], p.view(S * L, P1, D), s_i * L + l_i,
+                                                                      None)
+    return idx_pc, idx_cp, d2_cp
