@@ -21,7 +21,11 @@ SEMTRUX — any :class:`SemtruxConfig` field plus ``seed``; SVI — ``lr``,
 
 Reference: a :class:`~inference.toy_models.ToyProblem` (exact moments and sampler), a dict with
 ``mean``/``cov`` and optionally ``samples``, a tensor of reference samples ``[n, B, d]``, or ``"nuts"``
-(``method_options["reference"]`` are passed to :func:`~inference.mcmc.nuts_posterior`).
+(``method_options["reference"]`` are passed to :func:`~inference.mcmc.nuts_posterior`), or None (no
+posterior accuracy: the accuracy fields are NaN; e.g. tuning by an ``extra_metrics`` column).
+``reference_tasks`` (indices into the task dimension) says that the reference describes only those
+tasks (an expensive reference, such as a long NUTS run, on a few of them): accuracy is measured on
+those columns of each method's samples, while every method still runs on all tasks.
 Each row: method, budget, iterations, wall_s, num_evals (target evaluations: (sample, task) pairs at
 which log p̃ and its gradient were computed), elbo (per task, NaN for NUTS), the
 :func:`~inference.metrics.posterior_accuracy` fields and ``error`` (empty; for a method that raised, one
@@ -111,8 +115,12 @@ def _reference(reference: Any, model: Callable[..., Any], args: tuple, kwargs: d
 _EXTRA: list[Callable[[Tensor], dict[str, float]] | None] = [None]
 
 
-def _evaluate(samples: Tensor, ref: tuple[Tensor, Tensor, Tensor | None]) -> dict[str, float]:
-    out = posterior_accuracy(samples, *ref)
+def _evaluate(samples: Tensor, ref: tuple[Tensor, Tensor, Tensor | None, Tensor | None] | None) -> dict[str, float]:
+    if ref is None:
+        out = {"mean_err": math.nan, "cov_err": math.nan, "moment_err": math.nan}
+    else:
+        mean, cov, ref_samples, tasks = ref
+        out = posterior_accuracy(samples if tasks is None else samples[:, tasks], mean, cov, ref_samples)
     out.setdefault("swd", math.nan)
     if _EXTRA[0] is not None:
         out.update(_EXTRA[0](samples))
@@ -138,6 +146,7 @@ def compare(
     warmup: bool = True,
     record_failures: bool = True,
     stop_when: Callable[[dict[str, Any]], bool] | None = None,
+    reference_tasks: Sequence[int] | None = None,
 ) -> list[dict[str, Any]]:
     """Run every method with the budgets and return (and save) the table of rows; see the module docstring."""
     if budget_kind not in ("iterations", "seconds"):
@@ -146,7 +155,13 @@ def compare(
         raise ValueError(f"budgets must be a non-empty list of positive numbers, got {list(budgets)}")
     args, kwargs = tuple(model_args), dict(model_kwargs or {})
     opts = dict(method_options or {})
-    ref = _reference(reference, model, args, kwargs, site, opts.get("reference", {}), num_eval_samples)
+    ref = None
+    if reference is not None:
+        ref = _reference(reference, model, args, kwargs, site, opts.get("reference", {}), num_eval_samples)
+        tasks = None if reference_tasks is None else torch.as_tensor(list(reference_tasks), dtype=torch.long)
+        if tasks is not None and tasks.numel() != ref[0].shape[0]:
+            raise ValueError(f"reference_tasks: {tasks.numel()} tasks given, the reference describes {ref[0].shape[0]}")
+        ref = (*ref, tasks)
     budgets = sorted(budgets)
     rows: list[dict[str, Any]] = []
     _EXTRA[0] = extra_metrics
@@ -200,7 +215,7 @@ def _failed_row(label: str, err: Exception) -> dict[str, Any]:
             "error": f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"[:300]}
 
 
-def _run_stepped(label: str, runner: Any, budgets: Sequence[float], kind: str, ref: tuple,
+def _run_stepped(label: str, runner: Any, budgets: Sequence[float], kind: str, ref: tuple | None,
                  n_eval: int, elbo_particles: int,
                  stop_when: Callable[[dict[str, Any]], bool] | None = None) -> list[dict[str, Any]]:
     rows, wall = [], 0.0
@@ -219,7 +234,7 @@ def _run_stepped(label: str, runner: Any, budgets: Sequence[float], kind: str, r
 
 
 def _run_nuts(label: str, model: Callable[..., Any], args: tuple, kwargs: dict, site: str,
-              budgets: Sequence[float], kind: str, options: dict, ref: tuple,
+              budgets: Sequence[float], kind: str, options: dict, ref: tuple | None,
               warmup: bool = True) -> list[dict[str, Any]]:
     sizes = options.pop("budgets", None)
     if sizes is None:

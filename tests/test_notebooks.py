@@ -15,7 +15,8 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
 def test_notebooks_exist_and_are_stored_without_outputs():
-    assert [p.name for p in NOTEBOOKS][:1] == ["01_quickstart.ipynb"] and len(NOTEBOOKS) >= 2
+    names = [p.name for p in NOTEBOOKS]
+    assert names[:3] == ["01_quickstart.ipynb", "02_inference_schemes.ipynb", "03_scripted_training.ipynb"], names
     for p in NOTEBOOKS:
         nb = nbformat.read(p, as_version=4)
         code = [c for c in nb.cells if c.cell_type == "code"]

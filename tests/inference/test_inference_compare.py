@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import csv
+import math
 
 import pytest
 import torch
 
 from inference.compare import ROW_FIELDS, compare, time_to_threshold
+from inference.metrics import posterior_accuracy
 from inference.svi import SVIRunner
 from inference.toy_models import make_linear_gaussian
 
@@ -81,3 +83,29 @@ def test_seconds_budget(problem):
     rows = compare(problem.model, problem.args, methods=["SEMTRUX"], budgets=[0.2], budget_kind="seconds",
                    reference=problem, num_eval_samples=500, elbo_particles=0)
     assert rows[0]["wall_s"] >= 0.2 and rows[0]["iterations"] >= 1
+
+
+
+def test_reference_on_a_subset_of_tasks_and_no_reference(problem):
+    """A reference for tasks [2, 0] is compared with those columns of each method's samples; ``reference=None``
+    leaves the accuracy NaN and keeps the extra metrics."""
+    exact = problem.exact_samples(1000)
+    sub = {"mean": problem.mean[[2, 0]], "cov": problem.cov[[2, 0]], "samples": exact[:, [2, 0]]}
+    seen = []
+
+    def keep(z):
+        seen.append(z.clone())
+        return {"first_mean": float(z[:, 2, 0].mean())}
+
+    kw = dict(methods=["SEMTRUX"], budgets=[3, 30], num_eval_samples=1000, elbo_particles=0, extra_metrics=keep)
+    rows = compare(problem.model, problem.args, reference=sub, reference_tasks=[2, 0], **kw)
+    for r, z in zip(rows, seen, strict=True):
+        want = posterior_accuracy(z[:, [2, 0]], sub["mean"], sub["cov"], sub["samples"])
+        assert z.shape[1] == 4 and r["moment_err"] == pytest.approx(want["moment_err"], rel=1e-12)
+        assert r["swd"] == pytest.approx(want["swd"], rel=1e-12)
+    assert rows[1]["moment_err"] < rows[0]["moment_err"]
+    rows_none = compare(problem.model, problem.args, reference=None, **kw)
+    assert all(math.isnan(r["moment_err"]) and math.isnan(r["swd"]) for r in rows_none)
+    assert rows_none[0]["first_mean"] == pytest.approx(rows[0]["first_mean"], rel=1e-12)
+    with pytest.raises(ValueError, match="reference_tasks"):
+        compare(problem.model, problem.args, reference=sub, reference_tasks=[0, 1, 2], **kw)
