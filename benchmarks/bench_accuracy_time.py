@@ -231,7 +231,8 @@ def run_context(model: Any, cfg: Any, data: Path, c: int, tuned: dict[str, dict]
     svi = sorted((first_time(rows, g, "rollout_mse", target), g) for g in SVI)
     summary = {"C": c, "target": target, "semtrux_s": sem_s, "best_svi_s": svi[0][0],
                "best_svi": svi[0][1] if math.isfinite(svi[0][0]) else "none",
-               "nuts_s": first_time(nuts, "NUTS", "rollout_mse_subset", target_subset), "prediction_s": pred_s}
+               "nuts_s": first_time(nuts, "NUTS", "rollout_mse_subset", target_subset), "prediction_s": pred_s,
+               "nuts_tasks": sub.num_tasks}
     summary["speedup"] = summary["best_svi_s"] / sem_s if math.isfinite(sem_s) else math.nan
     for label in dict.fromkeys(r["method"] for r in rows):
         mine = [r for r in rows if r["method"] == label]
@@ -306,7 +307,8 @@ def plot(rows: list[dict], summaries: list[dict], path: Path) -> None:
                 pts = [(r["s_per_task"], r[key]) for r in mine if r["method"] == m and not r["error"]
                        and math.isfinite(r.get(key, math.nan))]
                 if pts:
-                    ax.plot(*zip(*pts, strict=True), marker="o", ms=2.5, lw=1.2, color=colors[m], label=m)
+                    label = f"NUTS (its {summ['nuts_tasks']} task(s))" if m == "NUTS" else m
+                    ax.plot(*zip(*pts, strict=True), marker="o", ms=2.5, lw=1.2, color=colors[m], label=label)
             if key == "rollout_mse":
                 ax.axhline(summ["target"], color="k", ls="--", lw=0.8, label="target (SEMTRUX, 100 it)")
                 for r, mk in zip([r for r in mine if r["method"] in ("MGN", "MGN(M)")], "s^", strict=False):
