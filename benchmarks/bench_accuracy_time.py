@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import math
 import os
 import statistics
@@ -197,6 +198,18 @@ def first_time(rows: list[dict], label: str, key: str, target: float) -> float:
     return hits[0] if hits else math.inf
 
 
+def report(rows: list[dict], key: str, goal: float) -> None:
+    """One line for the method of ``rows``: time to the target and its last evaluation."""
+    last = rows[-1]
+    if last["error"]:
+        print(f"  {last['method']:>12s} FAILED: {last['error']}", flush=True)
+        return
+    print(f"  {last['method']:>12s} to target {first_time(rows, last['method'], key, goal):9.4f}"
+          f" s/task | last: {last['iterations']:5d} it, {last['s_per_task']:8.4f} s/task, rollout MSE "
+          f"{last['rollout_mse']:.3e}, ELBO {last['elbo']:10.1f}, moment_err {last['moment_err']:.3f}, "
+          f"swd {last['swd']:.3f}", flush=True)
+
+
 def run_context(model: Any, cfg: Any, data: Path, c: int, tuned: dict[str, dict], sem_opts: dict,
                 s: Settings) -> tuple[list[dict], dict[str, Any]]:
     test = Problem(model, cfg, data, "test", s.test_tasks, c, subset=s.nuts_tasks)
@@ -209,24 +222,29 @@ def run_context(model: Any, cfg: Any, data: Path, c: int, tuned: dict[str, dict]
           f"in {time.perf_counter() - t0:.0f}s", flush=True)
     common = dict(reference=ref, reference_tasks=range(s.nuts_tasks), num_eval_samples=s.eval_samples,
                   elbo_particles=ELBO_PARTICLES)
-    rows = test.compare(["SEMTRUX"], geometric(1, s.semtrux_max, s.ratio, include=(100, s.semtrux_max)),
-                        method_options={"SEMTRUX": sem_opts}, **common)
+
+    def timed(new: list[dict], problem: Problem) -> list[dict]:
+        for r in new:
+            r["s_per_task"] = r["wall_s"] / problem.num_tasks + pred_s
+            r["context_size"] = c
+        return new
+
+    rows = timed(test.compare(["SEMTRUX"], geometric(1, s.semtrux_max, s.ratio, include=(100, s.semtrux_max)),
+                              method_options={"SEMTRUX": sem_opts}, **common), test)
     at100 = next(r for r in rows if r["iterations"] == 100)
     target, target_subset = at100["rollout_mse"], at100["rollout_mse_subset"]
+    report(rows, "rollout_mse", target)
     for guide in SVI:
-        rows += test.compare([guide], geometric(1, s.svi_max, s.ratio, include=(s.svi_max,)),
-                             method_options={guide: tuned[guide]},
-                             stop_when=lambda r: r["rollout_mse"] <= target, **common)
-    for r in rows:
-        r["s_per_task"] = r["wall_s"] / test.num_tasks + pred_s
+        new = timed(test.compare([guide], geometric(1, s.svi_max, s.ratio, include=(s.svi_max,)),
+                                 method_options={guide: tuned[guide]},
+                                 stop_when=lambda r: r["rollout_mse"] <= target, **common), test)
+        report(new, "rollout_mse", target)
+        rows += new
     nuts_opts = {"seed": 0, "max_tree_depth": s.nuts_depth}
-    nuts = sub.compare(["NUTS"], list(s.nuts_budgets), method_options={"NUTS": nuts_opts}, reference=ref,
-                       num_eval_samples=s.eval_samples, elbo_particles=0)
-    for r in nuts:
-        r["s_per_task"] = r["wall_s"] / sub.num_tasks + pred_s
+    nuts = timed(sub.compare(["NUTS"], list(s.nuts_budgets), method_options={"NUTS": nuts_opts}, reference=ref,
+                             num_eval_samples=s.eval_samples, elbo_particles=0), sub)
+    report(nuts, "rollout_mse_subset", target_subset)
     rows += nuts
-    for r in rows:
-        r["context_size"] = c
     sem_s = first_time(rows, "SEMTRUX", "rollout_mse", target)
     svi = sorted((first_time(rows, g, "rollout_mse", target), g) for g in SVI)
     summary = {"C": c, "target": target, "semtrux_s": sem_s, "best_svi_s": svi[0][0],
@@ -234,17 +252,7 @@ def run_context(model: Any, cfg: Any, data: Path, c: int, tuned: dict[str, dict]
                "nuts_s": first_time(nuts, "NUTS", "rollout_mse_subset", target_subset), "prediction_s": pred_s,
                "nuts_tasks": sub.num_tasks}
     summary["speedup"] = summary["best_svi_s"] / sem_s if math.isfinite(sem_s) else math.nan
-    for label in dict.fromkeys(r["method"] for r in rows):
-        mine = [r for r in rows if r["method"] == label]
-        if mine[-1]["error"]:
-            print(f"  {label:>12s} FAILED: {mine[-1]['error']}", flush=True)
-            continue
-        last = mine[-1]
-        key, goal = ("rollout_mse_subset", target_subset) if label == "NUTS" else ("rollout_mse", target)
-        print(f"  {label:>12s} to target {first_time(rows, label, key, goal):9.4f}"
-              f" s/task | last: {last['iterations']:5d} it, {last['s_per_task']:8.4f} s/task, rollout MSE "
-              f"{last['rollout_mse']:.3e}, ELBO {last['elbo']:10.1f}, moment_err {last['moment_err']:.3f}, "
-              f"swd {last['swd']:.3f}", flush=True)
+    print(f"C={c} target_rollout_mse={target:.4g} {line(summary)}", flush=True)
     return rows, summary
 
 
@@ -350,7 +358,9 @@ def main() -> None:
     ap.add_argument("--mgn-m", default=None, help="an MGN(M) baseline run (default: train mgn-m-plate-tiny briefly)")
     ap.add_argument("--contexts", default="5,10")
     ap.add_argument("--out", default="runs/bench_accuracy_time")
-    ap.add_argument("--svi-max", type=int, default=None, help="override the SVI step budget (default 2000; quick 600)")
+    ap.add_argument("--svi-max", type=int, default=None, help="override the SVI step budget (default 2000; quick 200)")
+    ap.add_argument("--svi-options", default=None,
+                    help="JSON of the tuned SVI options per guide (as printed after tuning): skips the tuning")
     args = ap.parse_args()
     warnings.filterwarnings("ignore", message=".*was not registered in the param store.*")
     torch.set_num_threads(1)
@@ -370,12 +380,20 @@ def main() -> None:
     print(f"model {run} (step {ck['step']}), data {data}; {s.test_tasks} test tasks, NUTS on {s.nuts_tasks}; "
           f"SEMTRUX {e.semtrux_variant} K={cfg.train.num_components} N_c={e.samples_per_component}; single "
           f"thread, machine shared (timings noisy; compare ratios)", flush=True)
-    tuned = tune(Problem(model, cfg, data, "val", s.val_tasks, contexts[-1]), sem_opts, s)
+    if args.svi_options:
+        tuned = json.loads(args.svi_options)
+        missing = [g for g in SVI if g not in tuned]
+        if missing:
+            raise SystemExit(f"--svi-options: no options for {missing}")
+    else:
+        tuned = tune(Problem(model, cfg, data, "val", s.val_tasks, contexts[-1]), sem_opts, s)
+    print(f"svi options: {json.dumps(tuned)}", flush=True)
     rows, summaries = [], []
     for c in contexts:
         r, summ = run_context(model, cfg, data, c, tuned, sem_opts, s)
         rows += r
         summaries.append(summ)
+        write_csv(rows, out / "accuracy_time.csv")  # what is done so far survives an interrupted run
     print("single points:", flush=True)
     rows += point_rows(cfg, data, args, s, contexts)
     write_csv(rows, out / "accuracy_time.csv")
