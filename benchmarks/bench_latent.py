@@ -10,8 +10,9 @@ rollout MSE (steps 1..T, normalised coordinates) of the trajectory predicted wit
 * ``z0``: z = 0 (the prior mean),
 * ``shuffled``: one z ~ q of *another* test task (the task order rolled by one),
 
-beside "nothing moves". If the latent carries the task, posterior < prior, z0 and shuffled; if posterior ≈ z0
-the model ignores z or the inference does not move q.
+beside "nothing moves"; every prediction gets the boundary condition (prescribed nodes on their recorded path,
+``apply_prescribed``) as in ``ltsgns evaluate``. If the latent carries the task, posterior < prior, z0 and
+shuffled; if posterior ≈ z0 the model ignores z or the inference does not move q.
 
 Usage: ``python benchmarks/bench_latent.py RUN DATA [--contexts 1,10] [--threads 1]``. Last line:
 ``posterior_mse=X prior_mse=Y z0_mse=Z shuffled_mse=S nothing_moves_mse=N`` at the largest C.
@@ -27,6 +28,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from ltsgns_pyro.evaluate.metrics import rollout_mse  # noqa: E402
+from ltsgns_pyro.tasks import apply_prescribed  # noqa: E402
 from ltsgns_pyro.train.components import load_tasks  # noqa: E402
 from ltsgns_pyro.train.evaluation import model_from_checkpoint  # noqa: E402
 from ltsgns_pyro.train.loop import load_run, make_predictor  # noqa: E402
@@ -62,7 +64,7 @@ def latent_sources(run: str, data: str, contexts: tuple[int, ...], seed: int = 0
                     "nothing_moves": batch.anchor_pos.unsqueeze(1).expand_as(truth),
                 }
             for k, p in preds.items():
-                sums[k] += rollout_mse(p, truth, batch.target_steps).sum().item()
+                sums[k] += rollout_mse(apply_prescribed(p, batch), truth, batch.target_steps).sum().item()
             count += b
         out[c] = {k: v / count for k, v in sums.items()}
     return out

@@ -255,13 +255,14 @@ class LazyTaskSet(TaskSet):
 
     def _gather_frames(
         self, traj_index: Sequence[int], sels: Sequence[Sequence]
-    ) -> tuple[list[np.ndarray], list[Trajectory] | None]:
+    ) -> tuple[list[np.ndarray], list[Trajectory] | None, np.ndarray]:
         """As :meth:`TaskSet._gather_frames`; with a graph store (no trajectory needed for the graphs), a
         trajectory that is not cached but whose static entry is gives only its mesh positions, one plain
         read, and only the selected frames are normalised (the same operations, so the same bits)."""
         if self.store is None:
             return super()._gather_frames(traj_index, sels)
         rows: dict[int, tuple[np.ndarray, bool]] = {}  # traj -> (positions, normalised?)
+        masks: dict[int, np.ndarray] = {}  # traj -> prescribed-node mask (from the trajectory or its static entry)
         for i in traj_index:
             if i in rows:
                 continue
@@ -271,8 +272,10 @@ class LazyTaskSet(TaskSet):
                 tr = self._trajectory(i)
             if tr is not None:
                 rows[i] = tr.mesh_pos, True
+                masks[i] = tr.prescribed_mask
             else:
                 rows[i] = read_raw(self._descriptor(), record.layouts[0]), False  # world units
+                masks[i] = record.traj.prescribed_mask
         norm = self.file.normalization
         out = []
         for sel in sels:
@@ -284,7 +287,7 @@ class LazyTaskSet(TaskSet):
                     raise DatasetError(f"{self.file.path}: trajectory {i}: positions contain NaN or Inf")
                 frames.append(x)
             out.append(np.stack(frames))
-        return out, None
+        return out, None, np.stack([masks[i] for i in traj_index])
 
     def _cached_graph(self, key: tuple[int, int]) -> Graph | None:
         if self.keeps_graphs is False or self.graph_cache.limit_bytes == 0:

@@ -24,6 +24,14 @@ A guide table for all training tasks has ``num_train_tasks`` rows; test tasks ge
 If a drawn ``C`` exceeds the future of some task in the batch (late anchors in short trajectories), the
 batch uses the smallest future length of its tasks instead; the batch size still follows the drawn ``C``.
 
+**Prescribed nodes** (the boundary condition). ``TaskBatch.prescribed`` ``[B, N]`` marks the mesh nodes whose
+path the simulator prescribes (``Trajectory.prescribed_mask``: the plate's fixed bottom row, the tissue's
+clamped base row and gripped patch); for a batch with ``target_steps``, ``TaskBatch.prescribed_pos``
+``[B, Q, N, D]`` holds their recorded positions at those steps and **0 at every other node**, so it carries
+the known input of the simulation, never the unknown being predicted (that is ``target_pos``, the evaluation
+truth). :func:`apply_prescribed` is the one place where a prediction takes the recorded path at prescribed
+nodes; every evaluated method goes through it (MGN rollouts follow the same path step by step).
+
 Seeds: every draw derives its seed with :func:`ltsgns_pyro.seeding.stream_seed` from the user's ``seed``, a
 named :class:`~ltsgns_pyro.seeding.Stream` and the draw's keys (epoch, trajectory, anchor, frame, C).
 """
@@ -64,6 +72,26 @@ def share_topology(tr: Trajectory, ref: Trajectory) -> Trajectory:
     return replace(tr, **same) if same else tr
 
 
+def apply_prescribed(pred: torch.Tensor, batch: TaskBatch) -> torch.Tensor:
+    """``pred [..., B, Q, N, D]`` at ``batch.target_steps`` with the prescribed nodes on their recorded path.
+
+    The one place where a prediction gets the boundary condition (module docstring): every node with
+    ``batch.prescribed`` takes ``batch.prescribed_pos`` (bit for bit), every other node keeps ``pred``'s value.
+    Leading dimensions (samples) broadcast. A batch without prescribed nodes returns ``pred`` itself; one with
+    prescribed nodes but no ``prescribed_pos`` (no ``target_steps``) raises.
+    """
+    m, p = batch.prescribed, batch.prescribed_pos
+    if m is None or (p is None and not bool(m.any())):
+        return pred
+    if p is None:
+        raise ValueError("apply_prescribed: the batch has prescribed nodes but no prescribed_pos; build it with "
+                         "target_steps (the frames of the prediction)")
+    if pred.dim() < 4 or tuple(pred.shape[-4:]) != tuple(p.shape):
+        raise ValueError(f"apply_prescribed: prediction {tuple(pred.shape)} is not [..., B, Q, N, D] = "
+                         f"[..., {', '.join(map(str, p.shape))}] at the batch's target_steps")
+    return torch.where(m.to(pred.device)[:, None, :, None], p.to(device=pred.device, dtype=pred.dtype), pred)
+
+
 def batch_size_for(context_size: int, batch_cost: float) -> int:
     """``floor(batch_cost / (0.8 + 0.2·C))``, at least 1 (paper appendix, SPEC §2)."""
     return max(1, int(np.floor(batch_cost / (0.8 + 0.2 * context_size) + 1e-9)))
@@ -92,6 +120,9 @@ class TaskBatch:
         faces: ``[F, 3]`` mesh triangles (shared by all tasks: same mesh topology per task family).
         surface_nodes: ``[Ns]`` mesh nodes compared with point clouds (the family's ``surface``), computed once.
         family: the task family's name (``ltsgns_pyro.families``).
+        prescribed: ``[B, N]`` bool, the prescribed (boundary-condition) mesh nodes of each task, or None.
+        prescribed_pos: ``[B, Q, N, D]`` recorded positions of the prescribed nodes at ``target_steps`` and 0 at
+            the other nodes (no ground truth of the predicted nodes), or None without ``target_steps``.
     """
 
     graph: Graph
@@ -112,6 +143,8 @@ class TaskBatch:
     faces: np.ndarray
     surface_nodes: torch.Tensor
     family: str
+    prescribed: torch.Tensor | None = None
+    prescribed_pos: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -168,6 +201,7 @@ class TaskBatch:
             raise ValueError("TaskBatch.point_clouds and point_mask: give both or neither")
         if self.point_clouds is not None and not torch.isfinite(self.point_clouds).all():
             raise ValueError("TaskBatch.point_clouds: contains NaN or Inf")
+        self._validate_prescribed()
         if self.id_space not in ID_SPACES:
             raise ValueError(f"TaskBatch.id_space: expected one of {ID_SPACES}, got {self.id_space!r}")
         ids = self.task_ids
@@ -178,6 +212,31 @@ class TaskBatch:
             )
         if ids.unique().numel() != B:
             raise ValueError("TaskBatch.task_ids: ids repeat within the batch (a task plate subsample is distinct)")
+
+    def _validate_prescribed(self) -> None:
+        B, N = self.anchor_pos.shape[:2]
+        m, p = self.prescribed, self.prescribed_pos
+        if m is not None and (m.dtype != torch.bool or tuple(m.shape) != (B, N)):
+            raise ValueError(f"TaskBatch.prescribed: expected a bool mask [{B}, {N}], got {m.dtype} {tuple(m.shape)}")
+        if p is None:
+            return
+        if self.target_steps is None:
+            raise ValueError("TaskBatch.prescribed_pos: given without target_steps (its frames); drop both together")
+        q = len(self.target_steps)
+        if m is None or tuple(p.shape) != (B, q, N, self.dim):
+            raise ValueError(
+                f"TaskBatch.prescribed_pos: expected [B, Q, N, D] = [{B}, {q}, {N}, {self.dim}] at target_steps "
+                f"with the mask prescribed, got {tuple(p.shape)} (prescribed {'given' if m is not None else 'None'})"
+            )
+        if not torch.isfinite(p).all():
+            raise ValueError("TaskBatch.prescribed_pos: contains NaN or Inf")
+        if (p[~m.unsqueeze(1).expand(p.shape[:3])] != 0).any():
+            raise ValueError("TaskBatch.prescribed_pos: must be 0 at nodes that are not prescribed")
+
+    def without_truth(self) -> TaskBatch:
+        """This batch without the evaluation truth ``target_pos`` (what a predictor is given, SPEC §7); the
+        boundary condition ``prescribed`` / ``prescribed_pos`` and ``target_steps`` stay."""
+        return replace(self, target_pos=None)
 
     def check_compatible(self, dim: int, dtype: torch.dtype) -> None:
         """Raise ``ValueError`` if this batch does not fit a model of dimension ``dim`` and parameter ``dtype``."""
@@ -325,11 +384,13 @@ class TaskSet:
 
     def _gather_frames(
         self, traj_index: Sequence[int], sels: Sequence[Sequence]
-    ) -> tuple[list[np.ndarray], list[Trajectory] | None]:
+    ) -> tuple[list[np.ndarray], list[Trajectory] | None, np.ndarray]:
         """For each selection (one frame index or index array per task), the tasks' normalised float64 mesh
-        frames stacked ``[B, ...]``; and the trajectories read for it (None where none were read)."""
+        frames stacked ``[B, ...]``; the trajectories read for it (None where none were read); and the
+        tasks' prescribed-node masks ``[B, N]`` bool."""
         trajs = [self._trajectory(i) for i in traj_index]
-        return [np.stack([tr.mesh_pos[k] for tr, k in zip(trajs, sel, strict=True)]) for sel in sels], trajs
+        frames = [np.stack([tr.mesh_pos[k] for tr, k in zip(trajs, sel, strict=True)]) for sel in sels]
+        return frames, trajs, np.stack([tr.prescribed_mask for tr in trajs])
 
     def _batch_graph(
         self, traj_index: Sequence[int], anchors: Sequence[int], trajs: Sequence[Trajectory] | None = None
@@ -439,11 +500,15 @@ class TaskSet:
         sels = [anchors] + ([list(ctx)] if self.context == "mesh" else [])
         sels += [] if tgt is None else [[tgt.numpy()] * len(traj_index)]
         # only the frames the batch needs, gathered in float64 and cast like torch.as_tensor(mesh_pos, dtype)
-        arrays, trajs = self._gather_frames(traj_index, sels)
+        arrays, trajs, masks = self._gather_frames(traj_index, sels)
         gathered = [torch.from_numpy(x).to(self.dtype) for x in arrays]
         anchor_pos = gathered[0]
         context_pos = gathered[1] if self.context == "mesh" else None
         target_pos = None if tgt is None else gathered[-1]
+        prescribed = torch.from_numpy(masks)
+        prescribed_pos = None  # the boundary condition: recorded positions of prescribed nodes only
+        if target_pos is not None:
+            prescribed_pos = torch.where(prescribed[:, None, :, None], target_pos, torch.zeros((), dtype=self.dtype))
         clouds = mask = None
         if self.context == "pointcloud":
             clouds = torch.stack([self._clouds(i, ctx[b], seed, epoch) for b, i in enumerate(traj_index)])
@@ -467,6 +532,8 @@ class TaskSet:
             faces=self.faces,
             surface_nodes=self.surface_nodes,
             family=self.task,
+            prescribed=prescribed,
+            prescribed_pos=prescribed_pos,
         )
 
     # ---- training tasks -------------------------------------------------------------------------------

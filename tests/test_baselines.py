@@ -30,7 +30,7 @@ from ltsgns_pyro.baselines.train import Topology, TrainResult
 from ltsgns_pyro.graph import AnchorGraphBuilder, GraphSpec, build_graph, unbatch_graphs
 from ltsgns_pyro.model import LTSGNS, ModelConfig
 from ltsgns_pyro.scenes.trajectory import Trajectory
-from ltsgns_pyro.tasks import TaskSet
+from ltsgns_pyro.tasks import TaskSet, apply_prescribed
 
 SMALL = MGNConfig(latent=16, num_blocks=2, decoder_hidden=16, decoder_layers=1)
 
@@ -223,7 +223,9 @@ def test_mgn_mp_is_ltsgns_with_zero_latent():
     res = TrainResult(replace(preset("mgn-mp-plate-tiny"), mp=model.config), model, Topology.of(trajs[0]))
     full = BaselinePredictor(res).predict(trajs)
     steps = torch.arange(tasks.num_steps + 1)
-    torch.testing.assert_close(full, model.predict(batch, z0, steps=steps), rtol=1e-6, atol=1e-6)
+    # prescribed nodes (the bottom row) take their recorded path (the boundary condition, test_prescribed.py)
+    torch.testing.assert_close(full, apply_prescribed(model.predict(batch, z0, steps=steps), batch), rtol=1e-6,
+                               atol=1e-6)
 
 
 def test_mgn_mp_loss_is_the_zero_z_gaussian_nll():

@@ -121,7 +121,7 @@ def test_empty_context_is_prior_only():
     ts, model = make()
     batch = next(ts.test_batches(0))
     assert site_shapes(model, batch) == {"z": (3,), "trajectory": (3,)}
-    assert site_shapes(model, replace(batch, target_steps=None, target_pos=None)) == {"z": (3,)}
+    assert site_shapes(model, replace(batch, target_steps=None, target_pos=None, prescribed_pos=None)) == {"z": (3,)}
     z = torch.randn(4, 3, 8)
     torch.testing.assert_close(model.target(batch)(z), dist.Normal(0, 1).log_prob(z).sum(-1))
 

@@ -1,5 +1,6 @@
 """Prescribed mesh nodes (SPEC §1, §7): the scenes' boundary sets on the recorded mesh, stored in the data
-(schema 2, derived for schema 1 files), masked in MGN's noise and loss, and following the data in rollouts."""
+(schema 2, derived for schema 1 files), masked in MGN's noise and loss, following the data in rollouts; and
+the same boundary condition for every evaluated method (``TaskBatch.prescribed_pos``, ``apply_prescribed``)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,20 @@ import pytest
 import torch
 from fakes import fake_plate
 
-from ltsgns_pyro.baselines import MeshStepModel, MGNConfig, TrajectoryTensors, rollout
+from inference import SemtruxConfig
+from ltsgns_pyro.baselines import BaselinePredictor, MeshStepModel, MGNConfig, TrajectoryTensors, preset, rollout
+from ltsgns_pyro.baselines.train import Topology, TrainResult
 from ltsgns_pyro.data.hdf5 import GENERATOR_VERSION, DatasetError, Normalization, TrajectoryFile, write_trajectories
+from ltsgns_pyro.evaluate import (
+    BaselineTaskPredictor,
+    LTSGNSPredictor,
+    NothingMovesPredictor,
+    Prediction,
+    evaluate,
+    interval_coverage,
+)
+from ltsgns_pyro.lazy_tasks import LazyTaskSet
+from ltsgns_pyro.model import LTSGNS, ModelConfig
 from ltsgns_pyro.scenes import (
     build_plate_scene,
     build_tissue_scene,
@@ -21,6 +34,7 @@ from ltsgns_pyro.scenes import (
     tissue_prescribed,
 )
 from ltsgns_pyro.scenes.tissue import MID_LAYER, N_SIDE
+from ltsgns_pyro.tasks import TaskSet, apply_prescribed
 
 SMALL = MGNConfig(latent=16, num_blocks=2, decoder_hidden=16, decoder_layers=1, norm_max_updates=100)
 
@@ -120,3 +134,179 @@ def test_a_diverged_rollout_raises_naming_frame_and_trajectory():
     model.step = step
     with pytest.raises(FloatingPointError, match=r"non-finite predicted positions at frame 2 .*trajectories \[1\]"):
         rollout(model, data)
+
+
+# ---- the same boundary condition for every method at prediction time ---------------------------------------
+
+
+def gripped_plate(seed: int, steps: int = 10):
+    """``fake_plate`` with one top node gripped (its column depends on the seed, as the tissue's gripper) and
+    moved along a scripted path, besides the fixed bottom row: prescribed nodes that do *not* stay put."""
+    tr = fake_plate(seed, steps=steps)
+    node = 3 * 4 + seed % 4
+    mask, pos = tr.prescribed.copy(), tr.mesh_pos.copy()
+    mask[node] = True
+    pos[:, node] = pos[0, node] + np.linspace(0, 0.3, steps + 1)[:, None] * np.array([1.0, 0.5])
+    return replace(tr, mesh_pos=pos, prescribed=mask)
+
+
+TRAJS = [gripped_plate(s) for s in range(3)]
+
+
+def _recorded(batch, trajs=TRAJS):
+    """``[B, Q, N, D]`` recorded positions at the batch's target steps and ``[B, Q, N, D]`` prescribed mask."""
+    pos = torch.as_tensor(np.stack([trajs[int(i)].mesh_pos for i in batch.traj_index]), dtype=batch.dtype)
+    pos = pos[:, batch.target_steps]
+    mask = torch.as_tensor(np.stack([trajs[int(i)].prescribed for i in batch.traj_index]))
+    return pos, mask[:, None, :, None].expand_as(pos)
+
+
+def _lts_model(tasks):
+    torch.manual_seed(0)
+    return LTSGNS(tasks.graphs.spec, ModelConfig(latent=16, num_blocks=2, repeats=1, decoder_hidden=16, z_dim=2))
+
+
+def test_batch_carries_the_recorded_path_of_prescribed_nodes_and_nothing_else():
+    tasks = TaskSet(TRAJS)
+    batch = next(tasks.test_batches(3))
+    pos, fixed = _recorded(batch)
+    assert batch.prescribed.shape == (3, 16) and batch.prescribed.sum(1).tolist() == [5, 5, 5]
+    assert not torch.equal(batch.prescribed[0], batch.prescribed[1])  # per task: the gripped node differs
+    assert batch.prescribed_pos.shape == pos.shape
+    assert torch.equal(batch.prescribed_pos[fixed], pos[fixed])  # bit for bit the recorded path
+    assert torch.equal(batch.prescribed_pos[fixed], batch.target_pos[fixed])
+    assert float(batch.prescribed_pos[~fixed].abs().max()) == 0.0  # no truth of the predicted nodes
+    assert float((pos[:, -1] - pos[:, 0])[fixed[:, 0]].abs().max()) > 0.1  # the gripped nodes move
+    truthless = batch.without_truth()
+    assert truthless.target_pos is None and truthless.prescribed_pos is batch.prescribed_pos
+    train = next(tasks.train_batches(0, batch_cost=10))
+    assert train.prescribed is not None and train.prescribed_pos is None  # no target steps, no path
+    with pytest.raises(ValueError, match="prescribed_pos: must be 0 at nodes that are not prescribed"):
+        replace(batch, prescribed_pos=batch.target_pos)
+    with pytest.raises(ValueError, match="TaskBatch.prescribed_pos: expected"):
+        replace(batch, prescribed_pos=batch.prescribed_pos[:, 1:])
+    with pytest.raises(ValueError, match="prescribed_pos: given without target_steps"):
+        replace(batch, target_steps=None, target_pos=None)
+
+
+def test_apply_prescribed_overwrites_prescribed_nodes_only():
+    batch = next(TaskSet(TRAJS).test_batches(3))
+    pos, fixed = _recorded(batch)
+    pred = torch.randn((4, *pos.shape), generator=torch.Generator().manual_seed(0))
+    out = apply_prescribed(pred, batch)
+    for s in range(4):
+        assert torch.equal(out[s][fixed], pos[fixed]) and torch.equal(out[s][~fixed], pred[s][~fixed])
+    with pytest.raises(ValueError, match=r"not \[\.\.\., B, Q, N, D\]"):
+        apply_prescribed(pred[..., 1:, :, :], batch)
+    train = next(TaskSet(TRAJS).train_batches(0, batch_cost=10))
+    with pytest.raises(ValueError, match="no prescribed_pos; build it with target_steps"):
+        apply_prescribed(pred[0, : train.num_tasks], train)
+
+
+def test_lazy_batches_carry_the_same_boundary_condition(tmp_path):
+    trajs = [gripped_plate(s, steps=100) for s in range(3)]  # 37 kB of positions each
+    path = write_trajectories(tmp_path / "g.h5", trajs, task="plate", split="test",
+                              normalization=Normalization(np.zeros(2), 1.0), base_seed=0, nu_mode="x")
+    eager = TaskSet(TrajectoryFile(path), num_anchors=4)
+    # no cache; and a graph store with a cache that keeps the static entries but no whole trajectory, so that
+    # the masks of the second pass come from the static entries (LazyTaskSet._gather_frames)
+    for kw in (dict(cache_mb=0.0), dict(cache_mb=0.03, graph_store=tmp_path / "store")):
+        lazy = LazyTaskSet(path, num_anchors=4, **kw)
+        for k in range(2):
+            if k and "graph_store" in kw:
+                assert len(lazy.static_cache) == 3 and len(lazy.cache) == 0
+            pairs = [(next(eager.test_batches(5, batch_size=2)), next(lazy.test_batches(5, batch_size=2))),
+                     (next(eager.train_batches(0)), next(lazy.train_batches(0)))]
+            for a, b in pairs:
+                assert torch.equal(a.prescribed, b.prescribed)
+                assert (a.prescribed_pos is None) == (b.prescribed_pos is None)
+                if a.prescribed_pos is not None:
+                    assert a.prescribed_pos.dtype == b.prescribed_pos.dtype
+                    assert torch.equal(a.prescribed_pos, b.prescribed_pos)
+
+
+def test_ltsgns_predictions_follow_the_recorded_path_and_are_unchanged_elsewhere():
+    tasks = TaskSet(TRAJS)
+    model = _lts_model(tasks)
+    pred = LTSGNSPredictor(model, len(tasks), SemtruxConfig(num_components=1, dim=2, samples_per_component=4),
+                           iters=2, calibration_samples=8)
+    batch = next(tasks.test_batches(4)).without_truth()
+    pos, fixed = _recorded(batch)
+    out = pred(batch, 3)
+    with torch.no_grad():  # the same z again (seeded streams): the raw decoder predictions
+        enc = model.encode(batch)
+        raw_single = model.predict(batch, pred._z(1, batch, 0)[0], encoding=enc)
+        raw_mean = model.predict(batch, pred._z(3, batch, 1), encoding=enc).mean(0)
+    for got, raw in ((out.single, raw_single), (out.mean, raw_mean)):
+        assert torch.equal(got[fixed], pos[fixed]) and torch.equal(got[~fixed], raw[~fixed])
+        assert float((raw - pos)[fixed].abs().max()) > 1e-3  # without the overwrite they would differ
+    for d in out.draws:
+        assert torch.equal(d[fixed], pos[fixed])
+    spread = out.draws.std(0)
+    assert float(spread[fixed].abs().max()) == 0.0 and float(spread[~fixed].min()) > 0.0
+
+
+def test_mgn_mp_follows_the_recorded_path_and_mgn_rollouts_still_do():
+    tasks = TaskSet(TRAJS)
+    model = _lts_model(tasks)
+    res = TrainResult(replace(preset("mgn-mp-plate-tiny"), mp=model.config), model, Topology.of(TRAJS[0]))
+    full = BaselinePredictor(res).predict(TRAJS)  # frames 0..T
+    data = torch.as_tensor(np.stack([t.mesh_pos for t in TRAJS]), dtype=full.dtype)
+    fixed = torch.as_tensor(np.stack([t.prescribed for t in TRAJS]))[:, None, :, None].expand_as(full)
+    batch = next(tasks.test_batches(2))
+    with torch.no_grad():
+        raw = model.predict(batch, torch.zeros(3, 2))
+    assert torch.equal(full[fixed], data[fixed])
+    torch.testing.assert_close(full[~fixed], raw[~fixed], rtol=1e-6, atol=1e-6)
+    assert float((raw - data)[fixed].abs().max()) > 1e-3
+    via_eval = BaselineTaskPredictor(res, tasks)(batch.without_truth(), 1)
+    assert torch.equal(via_eval.single, full)
+    # MGN: the rollout steps along the recorded path; the batch's boundary condition is that same path
+    mgn = MeshStepModel.for_task("plate", 2, TRAJS[0].edges, TRAJS[0].collider_faces, SMALL)
+    roll = rollout(mgn, TrajectoryTensors.from_trajectories(TRAJS))
+    assert torch.equal(roll[fixed], data[fixed]) and float((roll - data)[~fixed].abs().max()) > 0
+    assert torch.equal(apply_prescribed(roll, batch), roll)
+
+
+def test_nothing_moves_holds_the_anchor_and_the_boundary_condition():
+    batch = next(TaskSet(TRAJS).test_batches(1)).without_truth()
+    pos, fixed = _recorded(batch)
+    out = NothingMovesPredictor()(batch, 1).single
+    anchor = batch.anchor_pos.unsqueeze(1).expand_as(out)
+    assert torch.equal(out[fixed], pos[fixed]) and torch.equal(out[~fixed], anchor[~fixed])
+
+
+def test_coverage_counts_free_nodes_only():
+    # S = 101 draws spread over [-1, 1] at every coordinate; truth 0 (inside) at nodes 0, 1, 5 (outside) at 2
+    draws = torch.linspace(-1, 1, 101).reshape(101, 1, 1, 1, 1).expand(101, 1, 3, 4, 2).clone()
+    truth = torch.zeros(1, 3, 4, 2)
+    truth[:, :, 2] = 5.0
+    draws[:, :, :, 3] = 7.0  # node 3 is prescribed: zero spread, equal to its truth
+    truth[:, :, 3] = 7.0
+    steps = torch.arange(3)
+    free = torch.tensor([[True, True, True, False]])
+    assert float(interval_coverage(draws, truth, steps)) == pytest.approx(3 / 4)
+    assert float(interval_coverage(draws, truth, steps, free=free)) == pytest.approx(2 / 3)
+    with pytest.raises(ValueError, match="free must be a bool mask"):
+        interval_coverage(draws, truth, steps, free=free[:, :3])
+
+
+def test_evaluate_gives_predictors_the_boundary_condition_but_not_the_truth():
+    seen = []
+
+    class Spy:
+        name = "spy"
+
+        def __call__(self, batch, num_samples):
+            seen.append((batch.target_pos, batch.prescribed_pos))
+            pred = apply_prescribed(torch.zeros_like(batch.prescribed_pos), batch)
+            return Prediction(pred, pred, None, 0.0, 0.0)
+
+    tasks = TaskSet(TRAJS)
+    res = evaluate([Spy(), NothingMovesPredictor()], tasks, [2], batch_size=2)
+    assert len(seen) == 2 and all(t is None and p is not None for t, p in seen)
+    # MSE over all mesh nodes: the prescribed ones add 0 (the spy predicts 0 at the free nodes)
+    truth = torch.as_tensor(np.stack([t.mesh_pos for t in TRAJS]), dtype=torch.float32)
+    free = ~torch.as_tensor(np.stack([t.prescribed for t in TRAJS]))[:, None, :, None].expand_as(truth)
+    want = (truth[:, 1:] * free[:, 1:]).square().double().mean(dim=(1, 2, 3)).mean()
+    assert res.row("spy", 2)["rollout_mse"] == pytest.approx(float(want), rel=1e-6)

@@ -3,6 +3,8 @@
 :class:`BaselinePredictor` turns any of the three baselines into ``predict(trajectories) -> [B, T+1, N, D]``
 (frame 0 is the anchor state, anchor 0): MGN and MGN(M) by an autoregressive :func:`rollout` (MGN(M) reads
 ν from the trajectories, i.e. from the data file), MGN(MP) by one LTS-GNS decoder pass with ``z = 0``.
+All three give prescribed nodes their recorded path (the boundary condition): the rollout at every step,
+MGN(MP) through :func:`~ltsgns_pyro.tasks.apply_prescribed` (the batch carries no truth, only that path).
 The context of a test task is ignored by all three. :func:`rollout_metrics` gives the paper's metrics.
 """
 
@@ -21,7 +23,7 @@ from ltsgns_pyro.baselines.train import TrainResult
 from ltsgns_pyro.graph import AnchorGraphBuilder
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.scenes.trajectory import Trajectory
-from ltsgns_pyro.tasks import TaskSet
+from ltsgns_pyro.tasks import TaskSet, apply_prescribed
 
 
 class BaselinePredictor:
@@ -48,9 +50,10 @@ class BaselinePredictor:
         if not isinstance(self.model, LTSGNS):
             raise TypeError(f"BaselinePredictor: unsupported model {type(self.model).__name__}")
         tasks = TaskSet(trajs, AnchorGraphBuilder(self.model.spec), dtype=dtype)
-        b = len(trajs)
-        batch = tasks.make_batch(range(b), [0] * b, np.zeros((b, 0), dtype=np.int64)).to(self.device)
-        return predict_mgn_mp(self.model, batch, steps=torch.arange(tasks.num_steps + 1, device=self.device))
+        b, frames = len(trajs), range(tasks.num_steps + 1)
+        batch = tasks.make_batch(range(b), [0] * b, np.zeros((b, 0), dtype=np.int64), target_steps=frames)
+        batch = batch.without_truth().to(self.device)
+        return apply_prescribed(predict_mgn_mp(self.model, batch, steps=batch.target_steps), batch)
 
 
 def rollout_metrics(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -4,7 +4,9 @@
 :func:`~ltsgns_pyro.evaluate.evaluate`: for a test batch (anchor 0) it predicts the batch's trajectories with
 :class:`~ltsgns_pyro.baselines.BaselinePredictor` — an MGN / MGN(M) rollout from frame 0 along the recorded
 kinematic path (MGN(M) reads ν from the trajectory, i.e. from the data file), or the MGN(MP) decoder with
-z = 0 — and returns it at ``batch.target_steps``. The context is ignored; the methods are deterministic
+z = 0 — and returns it at ``batch.target_steps``. Prescribed nodes follow their recorded path in all three
+(the rollout steps along it; MGN(MP) through :func:`~ltsgns_pyro.tasks.apply_prescribed` in
+:class:`~ltsgns_pyro.baselines.BaselinePredictor`). The context is ignored; the methods are deterministic
 (``mean == single``, no predictive draws, so ``coverage90`` is NaN) and have no inference time.
 """
 

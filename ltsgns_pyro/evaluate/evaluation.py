@@ -1,7 +1,9 @@
 """Evaluation of predictors on test tasks (SPEC §7): per trajectory (anchor 0) and context size C.
 
 For every predictor and C, every test trajectory is one task with C context frames (mesh states or point
-clouds, drawn with a seed per trajectory and C); the predictor returns the full trajectory; the metrics
+clouds, drawn with a seed per trajectory and C); the predictor is given the batch without the truth
+(``TaskBatch.without_truth``: context, anchor state and the boundary condition ``prescribed_pos``) and
+returns the full trajectory, prescribed nodes on their recorded path (:mod:`.predictor`); the metrics
 (:mod:`.metrics`) are computed per trajectory and reported as mean and std over trajectories, with wall time
 per task split into inference and prediction. Results: :class:`EvalResult` with one row per (method, C),
 the mean error over time per (method, C), and one example trajectory per (method, C) for the figures.
@@ -93,7 +95,7 @@ def evaluate(
             roll, last, roll_pp, last_pp, cov, curves = [], [], [], [], [], []
             inf_s = pred_s = 0.0
             for batch in batches:
-                out = pred_fn(batch, samples)
+                out = pred_fn(batch.without_truth(), samples)  # the boundary condition stays, the truth not
                 truth, steps = batch.target_pos, batch.target_steps
                 single, mean = out.single.cpu(), out.mean.cpu()
                 roll.append(rollout_mse(single, truth, steps))
@@ -102,7 +104,8 @@ def evaluate(
                 last_pp.append(last_step_mse(mean, truth, steps))
                 curves.append(mse_over_time(single, truth))
                 if out.draws is not None:
-                    cov.append(interval_coverage(out.draws.cpu(), truth, steps))
+                    free = None if batch.prescribed is None else ~batch.prescribed
+                    cov.append(interval_coverage(out.draws.cpu(), truth, steps, free=free))
                 inf_s += out.inference_s
                 pred_s += out.prediction_s
                 idx = (batch.traj_index == example_traj).nonzero()
@@ -159,9 +162,10 @@ def write_results(
     _atomic_text(csv_path, "\n".join(lines) + "\n")
     doc = {
         "meta": meta or {},
-        "notes": "MSE on mesh nodes in normalised coordinates; rollout MSE over steps 1..T (t = 0 excluded); "
-        "mean/std over trajectories; coverage90 = fraction of true coordinates inside the central 90 % "
-        "predictive interval (posterior samples + observation noise σ)",
+        "notes": "MSE on all mesh nodes in normalised coordinates; rollout MSE over steps 1..T (t = 0 excluded); "
+        "mean/std over trajectories; prescribed nodes follow their recorded path for every method (boundary "
+        "condition), so they add 0 to every MSE; coverage90 = fraction of true coordinates of the free (not "
+        "prescribed) nodes inside the central 90 % predictive interval (posterior samples + observation noise σ)",
         "rows": result.rows,
         "steps": result.steps,
         "error_over_time": {f"{m}@C={c}": v for (m, c), v in result.error_over_time.items()},

@@ -7,7 +7,14 @@ protocol, so baselines (MGN, MGN(M), MGN(MP)) plug in by implementing ``__call__
   SEMTRUX iterations with σ on the C context frames through the model's fast target, then the trajectory
   from one z ~ q (the reference protocol), the posterior-predictive mean over S samples, and predictive
   draws ``ŷ(z) + σ·ε`` for the spread and the calibration.
-* :class:`NothingMovesPredictor` — the trivial reference: the anchor state held for every step.
+* :class:`NothingMovesPredictor` — the trivial reference: the anchor state held for every step, except the
+  prescribed nodes, which follow their recorded path like every method's (on the plate they are the fixed
+  bottom row, so this is the plain anchor state; on the tissue the gripped patch moves).
+
+**Boundary condition.** Every predictor returns trajectories whose prescribed nodes (``batch.prescribed``)
+follow their recorded path (``batch.prescribed_pos``) through :func:`~ltsgns_pyro.tasks.apply_prescribed`:
+the single-sample trajectory, the mean and every predictive draw, which therefore have zero spread there.
+A predictor is given the batch without the evaluation truth (``TaskBatch.without_truth``).
 """
 
 from __future__ import annotations
@@ -21,7 +28,7 @@ import torch
 from inference import GMMGuide, SemtruxConfig
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.seeding import Stream, stream_seed
-from ltsgns_pyro.tasks import TaskBatch
+from ltsgns_pyro.tasks import TaskBatch, apply_prescribed
 
 
 @dataclass
@@ -69,14 +76,15 @@ def fast_target(model: LTSGNS, batch: TaskBatch, sigma: float, encoding: object 
 
 
 class NothingMovesPredictor:
-    """The anchor state held at every step ("nothing moves")."""
+    """The anchor state held at every step ("nothing moves"); prescribed nodes on their recorded path (the
+    boundary condition every method gets, module docstring)."""
 
     name = "nothing_moves"
 
     def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction:
         t0 = time.perf_counter()
         q = len(batch.target_steps)
-        pred = batch.anchor_pos.unsqueeze(1).expand(-1, q, -1, -1).clone()
+        pred = apply_prescribed(batch.anchor_pos.unsqueeze(1).expand(-1, q, -1, -1).clone(), batch)
         return Prediction(pred, pred, None, 0.0, time.perf_counter() - t0)
 
 
@@ -131,11 +139,13 @@ class LTSGNSPredictor:
         with torch.no_grad():
             t0 = time.perf_counter()
             enc = self.model.encode(batch)
-            single = self.model.predict(batch, self._z(1, batch, 0)[0], encoding=enc)
+            single = apply_prescribed(self.model.predict(batch, self._z(1, batch, 0)[0], encoding=enc), batch)
             prediction_s = time.perf_counter() - t0
-            mean = self.model.predict(batch, self._z(num_samples, batch, 1), encoding=enc).mean(0)
+            mean = apply_prescribed(self.model.predict(batch, self._z(num_samples, batch, 1), encoding=enc).mean(0),
+                                    batch)
             zc = self._z(self.calibration_samples, batch, 2)
             draws = self.model.predict(batch, zc, encoding=enc)
             g = torch.Generator().manual_seed(stream_seed(self.seed, Stream.PREDICT, 3, batch.context_size))
             draws = draws + self.sigma * torch.randn(draws.shape, generator=g, dtype=draws.dtype).to(draws.device)
+            draws = apply_prescribed(draws, batch)  # noise-free on the recorded path: zero spread there
         return Prediction(single, mean, draws, inference_s, prediction_s)
