@@ -18,7 +18,7 @@ from ltsgns_pyro.evaluate.posterior_problem import (
 )
 from ltsgns_pyro.graph import AnchorGraphBuilder
 from ltsgns_pyro.model import LTSGNS, ModelConfig
-from ltsgns_pyro.tasks import TaskSet
+from ltsgns_pyro.tasks import TaskSet, apply_prescribed
 
 SMALL = ModelConfig(latent=16, num_blocks=2, repeats=1, decoder_hidden=16, sigma=0.1)
 
@@ -53,8 +53,8 @@ def test_sample_rollout_mse_is_the_mean_over_samples(setup):
     z = torch.randn(5, 3, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
     got = sample_rollout_mse(model, batch, z)
     with torch.no_grad():
-        each = torch.stack([rollout_mse(model.predict(batch, z[s]), batch.target_pos, batch.target_steps)
-                            for s in range(5)])
+        each = torch.stack([rollout_mse(apply_prescribed(model.predict(batch, z[s]), batch), batch.target_pos,
+                                        batch.target_steps) for s in range(5)])  # the boundary condition applied
     torch.testing.assert_close(got, each.mean(0), rtol=1e-12, atol=0)
     metrics = posterior_rollout_metrics(model, batch, num_samples=5, subset=[2])
     m = metrics(torch.cat([z, torch.full((3, 3, 8), 1e3, dtype=torch.float64)]))  # only the first 5 count

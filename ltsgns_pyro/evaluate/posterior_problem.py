@@ -26,7 +26,7 @@ import torch
 from inference import SemtruxConfig
 from ltsgns_pyro.evaluate.metrics import rollout_mse
 from ltsgns_pyro.model import LTSGNS, Encoding
-from ltsgns_pyro.tasks import TaskBatch
+from ltsgns_pyro.tasks import TaskBatch, apply_prescribed
 
 __all__ = ["posterior_rollout_metrics", "sample_rollout_mse", "semtrux_options", "task_posterior_model"]
 
@@ -42,7 +42,7 @@ def task_posterior_model(model: LTSGNS, batch: TaskBatch) -> tuple[Callable[...,
             f"task_posterior_model: the batch holds {batch.num_tasks} of num_tasks_total={batch.num_tasks_total} "
             "tasks; build it from a task set of exactly its trajectories (load_tasks(..., max_trajectories=B))"
         )
-    inference_batch = replace(batch, target_steps=None, target_pos=None)
+    inference_batch = replace(batch, target_steps=None, target_pos=None, prescribed_pos=None)
     with torch.no_grad():
         encoding = model.encode(inference_batch)
 
@@ -55,12 +55,13 @@ def task_posterior_model(model: LTSGNS, batch: TaskBatch) -> tuple[Callable[...,
 def sample_rollout_mse(
     model: LTSGNS, batch: TaskBatch, z: torch.Tensor, encoding: Encoding | None = None
 ) -> torch.Tensor:
-    """Per-task rollout MSE ``[B]`` of the trajectories from ``z [S, B, d]``, averaged over the S samples."""
+    """Per-task rollout MSE ``[B]`` of the trajectories from ``z [S, B, d]``, averaged over the S samples
+    (prescribed nodes on their recorded path, as in ``ltsgns evaluate``)."""
     if batch.target_pos is None:
         raise ValueError("sample_rollout_mse: the batch has no targets (build it with test_batches)")
     S, B = z.shape[0], z.shape[1]
     with torch.no_grad():
-        pred = model.predict(batch, z.to(model.dtype), encoding=encoding)  # [S, B, Q, N, D]
+        pred = apply_prescribed(model.predict(batch, z.to(model.dtype), encoding=encoding), batch)  # [S, B, Q, N, D]
         truth = batch.target_pos.expand(S, *batch.target_pos.shape)
         per = rollout_mse(pred.flatten(0, 1).cpu(), truth.flatten(0, 1).cpu(), batch.target_steps.cpu())
     return per.view(S, B).mean(0)
