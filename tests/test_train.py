@@ -121,15 +121,30 @@ def test_checkpoint_from_other_config_or_data_is_refused(data_dir, tmp_path):
 
 
 def _fake_clock(monkeypatch, seconds=1.0):
-    """Every θ step reports ``seconds`` of step time (a deterministic clock for the wall-time budget)."""
+    """The loop's wall clock advances exactly ``seconds`` per θ step and not otherwise (a deterministic clock
+    for the wall-time budget, which times batch assembly + θ step)."""
+    import time as real_time
+
     import ltsgns_pyro.train.loop as loop_mod
+
+    class Clock:
+        now = 0.0
+        process_time = staticmethod(real_time.process_time)
+
+        @classmethod
+        def perf_counter(cls):
+            return cls.now
 
     real = loop_mod.theta_step
 
     def step(*a, **k):
-        return replace(real(*a, **k), step_s=seconds)
+        out = real(*a, **k)
+        Clock.now += seconds
+        return replace(out, step_s=seconds)
 
+    monkeypatch.setattr(loop_mod, "time", Clock)
     monkeypatch.setattr(loop_mod, "theta_step", step)
+    step.clock = Clock
     return loop_mod, step
 
 
@@ -163,6 +178,23 @@ def test_wall_time_budget_stops_validates_and_resumes_to_the_same_run(data_dir, 
     res = train(cfg, data_dir, tmp_path / "killed", resume=True, progress=False, log=lambda s: None)
     assert res.steps == 5 and res.train_s == 5.0
     _same(ck, load_checkpoint(tmp_path / "killed" / "last.pt"))
+
+
+def test_wall_time_budget_counts_batch_assembly(data_dir, tmp_path, monkeypatch):
+    from ltsgns_pyro.tasks import BatchSpec
+
+    _, step = _fake_clock(monkeypatch)
+    real_build = BatchSpec.build
+
+    def slow_build(self, *a, **k):  # assembling a batch costs 0.5 s on the loop's clock
+        step.clock.now += 0.5
+        return real_build(self, *a, **k)
+
+    monkeypatch.setattr(BatchSpec, "build", slow_build)
+    cfg = replace(MICRO, train=replace(MICRO.train, max_wall_s=4.4, validate_every=0, checkpoint_every_steps=0))
+    res = train(cfg, data_dir, tmp_path / "run", progress=False, log=lambda s: None)
+    assert (res.steps, res.train_s) == (3, 4.5)  # 1.5 s per step: the build is inside the budget, as for baselines
+    assert res.cpu_s > 0
 
 
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])

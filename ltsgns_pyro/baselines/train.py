@@ -19,6 +19,7 @@ naming the step (the last checkpoint stays).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import tempfile
@@ -99,6 +100,11 @@ def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
                 return d
         return None
     return None if a == b else f"{prefix[:-1]} (checkpoint {b!r}, now {a!r})"
+
+
+def _declared_defaults() -> dict[str, Any]:
+    """The top-level :class:`BaselineConfig` fields with a plain default (what a run had before they existed)."""
+    return {f.name: f.default for f in dataclasses.fields(BaselineConfig) if f.default is not dataclasses.MISSING}
 
 
 def _resumable(d: dict[str, Any]) -> dict[str, Any]:
@@ -217,7 +223,8 @@ def train_baseline(
     ckpt = Path(out_dir) / CHECKPOINT_NAME if out_dir is not None else None
     if ckpt is not None and resume and ckpt.exists():
         blob = _read_checkpoint(ckpt)
-        diff = _first_difference(_resumable(config.to_dict()), _resumable(blob["config"]))
+        old = {**_declared_defaults(), **blob["config"]}  # a field added after the checkpoint: its default
+        diff = _first_difference(_resumable(config.to_dict()), _resumable(old))
         if diff:
             raise ValueError(f"{ckpt}: checkpoint from another config: field {diff}")
         if blob["data_fingerprint"] != fingerprint:
@@ -225,7 +232,7 @@ def train_baseline(
         result.model.load_state_dict(blob["model"])
         optimizer.load_state_dict(blob["optimizer"])
         result.step, result.wall_s, result.history = int(blob["step"]), float(blob["wall_s"]), list(blob["history"])
-        result.cpu_s = float(blob.get("cpu_s", 0.0))
+        result.cpu_s = float(blob.get("cpu_s", blob["wall_s"]))  # older checkpoints: their wall time is spent
     step_loss = _StepLoss(config, trajectories, device)
     result.model.train()
     bar = None

@@ -3,8 +3,9 @@ trajectory as predicted by every finished run of one seed (LTS-GNS with mesh and
 MGN, MGN(M), MGN(MP)), each drawn over the ground truth.
 
 The runs are re-evaluated on that single trajectory through the same predictors as the grid
-(:data:`ltsgns_pyro.train.evaluation.METHODS`), with the grid's seed, so LTS-GNS infers z from the same C
-context frames as in ``results.csv`` (anchor 0).
+(:data:`ltsgns_pyro.train.evaluation.METHODS`), with the grid's seed and the same C context frames (anchor 0).
+The trajectory is inferred alone, not in the grid's batch, so LTS-GNS's z draw differs from the one behind
+``results.csv``: the frames illustrate, the table measures. A run whose checkpoint is gone is skipped.
 """
 
 from __future__ import annotations
@@ -62,10 +63,11 @@ def write_last_step_frames(out_dir: str | os.PathLike, split: str = "test", seed
     panels = []
     for prefix, name in NAMES.items():
         run = out / "runs" / f"{prefix}_s{seed}"
-        if run in runs:
+        if run in runs and (is_baseline_run(run) or any((run / f).exists() for f in ("best.pt", "last.pt"))):
             ctype = prefix.split("_")[1] if prefix.startswith("ltsgns") else "mesh"
             ex = predict_last_step(run, data, split, context, traj, seed, ctype)
-            label = f"{name}, C = {context}" if prefix.startswith("ltsgns") else name
+            c = min(context, len(ex.truth) - 1)
+            label = f"{name}, C = {c}" if prefix.startswith("ltsgns") else name
             panels.append((label, ex))
     if not panels:
         return None

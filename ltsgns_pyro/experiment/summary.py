@@ -155,7 +155,11 @@ def write_summary(results: str | os.PathLike, out_dir: str | os.PathLike, task: 
     if frames:
         from ltsgns_pyro.experiment.frames import write_last_step_frames
 
-        path = write_last_step_frames(out, split=split, data_dir=data_dir)
+        try:
+            path = write_last_step_frames(out, split=split, data_dir=data_dir)
+        except (OSError, ValueError, KeyError, RuntimeError) as e:  # the tables must not depend on the pictures
+            print(f"write_summary: last-step frames skipped ({type(e).__name__}: {e})")
+            path = None
         figs = [*figs, *([path] if path is not None else [])]
     lines = [f"# Experiment summary ({task})", "",
              "Mesh-node MSE in normalised coordinates, frames 1..T (t = 0 excluded); mean ± std over seeds (n). "

@@ -222,7 +222,9 @@ def _train(
         set_rng_state(ck["rng"])
         epoch, step, step_in_epoch = ck["epoch"], ck["step"], ck["step_in_epoch"]
         best_val, last_val, wall0 = ck["best_val"], ck["last_val"], ck["wall_s"]
-        train_s, cpu_s, val_step = ck.get("train_s", 0.0), ck.get("cpu_s", 0.0), ck.get("val_step", -1)
+        # a checkpoint from before the budget fields: its whole wall time counts as spent (never a fresh budget)
+        train_s, cpu_s = ck.get("train_s", ck["wall_s"]), ck.get("cpu_s", ck["wall_s"])
+        val_step = ck.get("val_step", -1)
         log(f"resuming {out} at epoch {epoch}, step {step}")
     if ctx.is_main:
         tmp = out / "config.toml.tmp"
@@ -230,7 +232,8 @@ def _train(
         os.replace(tmp, out / "config.toml")
         metrics = _CSV(out / "metrics.csv", METRICS, (lambda r: int(r["step"]) <= step) if ck else None)
         # validation rows are written after `epoch` is counted complete: keep those of completed epochs only
-        vlog = _CSV(out / "validation.csv", VALIDATION, (lambda r: int(r["epoch"]) <= epoch) if ck else None)
+        vlog = _CSV(out / "validation.csv", VALIDATION,
+                    (lambda r: int(r["epoch"]) <= epoch and int(r["step"]) <= step) if ck else None)
     else:  # other ranks write nothing
         metrics = vlog = _NoCSV()
     t = cfg.train
@@ -276,7 +279,7 @@ def _train(
                     continue  # done before the checkpoint we resumed from
                 if budget_spent():
                     break
-                c0 = time.process_time()
+                c0, w0 = time.process_time(), time.perf_counter()
                 try:
                     if ctx.active:
                         s = distributed_theta_step(model, guide, optimizer, spec, tasks, t, seed, step, device)
@@ -288,7 +291,7 @@ def _train(
                     return TrainResult(out, epoch, step, best_val, last_val, wall0 + time.perf_counter() - start,
                                        diverged, train_s=train_s)
                 step += 1
-                train_s += s.step_s
+                train_s += time.perf_counter() - w0  # batch assembly included, as in the baselines' timed step
                 cpu_s += time.process_time() - c0
                 if t.max_wall_s and ctx.active:  # every rank stops at the same step: rank 0's clock decides
                     train_s, cpu_s = broadcast_float(ctx, train_s), broadcast_float(ctx, cpu_s)
