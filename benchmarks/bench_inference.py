@@ -24,11 +24,11 @@ Prints one line per problem ``problem=NAME semtrux_s=X best_svi_s=Y best_svi=NAM
 and, last, the line for (a) ``semtrux_s=X best_svi_s=Y best_svi=NAME speedup=R nuts_s=Z``
 (``inf`` = not reached within the budgets; ``nan`` = not run). CSV + PNG per problem in ``--out``.
 
-``--quick`` (about 80 s of CPU time; wall time grows with the machine's load) keeps the protocol with fewer
+``--quick`` (about 80 s of CPU time, 56 s without NUTS on a core of its own) keeps the protocol with fewer
 tasks, a 2-point learning-rate grid (decay 0.995) tuned over at most 200 steps, SVI budgets up to 1000 steps
 (the quick problems' guides that reach the threshold do so within 450 steps on (a); GMMGradient's swd on (c)
-stalls at 0.103 from step 757 on) and SEMTRUX up to 60 iterations, and leaves NUTS out (``nuts_s=nan``: about
-25 s of CPU time for 500 samples on (a) alone).
+stalls at 0.103 from step 757 on) and SEMTRUX up to 60 iterations, and runs NUTS (500 kept samples) on (a) only:
+its ~25 s of CPU time there is the budget; (b) and (c) print ``nuts_s=nan``.
 
 Usage: ``python benchmarks/bench_inference.py [--quick] [--out runs/bench_inference]``
 """
@@ -136,9 +136,13 @@ def run_problem(name: str, spec: dict, tuned: dict[str, dict], quick: bool, out:
         rows += compare(prob.model, prob.args, methods=[guide], budgets=svi_budgets, reference=prob,
                         num_eval_samples=n_eval, elbo_particles=0, method_options={guide: tuned[guide]},
                         stop_when=stop, extra_metrics=extra)
-    # NUTS (one chain over all tasks' latents) needs ~500 kept samples for the threshold: 25 s CPU on the 16-task
-    # linear problem alone, so --quick leaves it out (nuts_s=nan); the full run has it on every problem
-    nuts_budgets = [] if quick else ([300, 600] if name == "linear_gaussian" else [500])
+    # NUTS (one chain over all tasks' latents) needs ~500 kept samples for the threshold: ~25 s CPU on the 16-task
+    # linear problem, so --quick runs it there only (the headline line) and leaves it out of the non-Gaussian
+    # problems (nuts_s=nan); the full run has it on every problem
+    if quick:
+        nuts_budgets = [500] if name == "linear_gaussian" else []
+    else:
+        nuts_budgets = [300, 600] if name == "linear_gaussian" else [500]
     if nuts_budgets:
         rows += compare(prob.model, prob.args, methods=["NUTS"], budgets=nuts_budgets, reference=prob,
                         num_eval_samples=n_eval, elbo_particles=0, method_options={"NUTS": {"seed": 0}},
@@ -181,7 +185,7 @@ def fmt(r: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true",
-                        help="fewer tasks, smaller tuning grid and budgets, no NUTS (~80 s CPU)")
+                        help="fewer tasks, smaller tuning grid and budgets, NUTS on the linear problem only (~80 s CPU)")
     parser.add_argument("--out", default="runs/bench_inference")
     parser.add_argument("--only", default=None, help="comma-separated problems (default: all)")
     args = parser.parse_args()
