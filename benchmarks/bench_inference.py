@@ -185,7 +185,7 @@ def fmt(r: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true",
-                        help="fewer tasks, smaller tuning grid and budgets, NUTS on the linear problem only (~80 s CPU)")
+                        help="fewer tasks, smaller grids and budgets, NUTS on the linear problem only (~80 s CPU)")
     parser.add_argument("--out", default="runs/bench_inference")
     parser.add_argument("--only", default=None, help="comma-separated problems (default: all)")
     args = parser.parse_args()
