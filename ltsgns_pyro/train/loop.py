@@ -289,7 +289,7 @@ def _train(
                     diverged = f"training diverged at epoch {epoch}: {e}; kept the last good checkpoint {last_path}"
                     log(diverged)
                     return TrainResult(out, epoch, step, best_val, last_val, wall0 + time.perf_counter() - start,
-                                       diverged, train_s=train_s)
+                                       diverged, train_s=train_s, cpu_s=cpu_s)
                 step += 1
                 train_s += time.perf_counter() - w0  # batch assembly included, as in the baselines' timed step
                 cpu_s += time.process_time() - c0
@@ -301,10 +301,9 @@ def _train(
                               semtrux_s=s.semtrux_s, step_s=s.step_s, wall_s=wall)
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{s.loss:.4g}", val=f"{last_val:.3g}")
-                if t.checkpoint_every_steps and step % t.checkpoint_every_steps == 0:
-                    step_in_epoch = i + 1
-                    checkpoint(last_path, epoch, step_in_epoch)
                 step_in_epoch = i + 1
+                if t.checkpoint_every_steps and step % t.checkpoint_every_steps == 0:
+                    checkpoint(last_path, epoch, step_in_epoch)
             else:  # the epoch ran to its end
                 step_in_epoch = 0
                 epoch += 1
