@@ -231,11 +231,22 @@ def _is_invalid_value_error(err: Exception) -> bool:
 
 
 class CallableTarget:
-    """Wrap ``fn(z [S, B, d]) -> log p̃ [S, B]``; ``dtype`` is the dtype ``fn`` computes in."""
+    """Wrap ``fn(z [S, B, d]) -> log p̃ [S, B]``; ``dtype`` is the dtype ``fn`` computes in.
 
-    def __init__(self, fn: Callable[[Tensor], Tensor], dtype: torch.dtype = torch.float64) -> None:
+    ``sample_chunk``: evaluate at most this many samples per call of ``fn`` (each chunk its own forward and
+    backward pass), so that a model whose activations for all ``S · B`` points would not fit in the cache
+    runs on cache-sized pieces; the samples are independent, so the result is the same function (up to float
+    rounding). ``None``: all S samples in one call.
+    """
+
+    def __init__(
+        self, fn: Callable[[Tensor], Tensor], dtype: torch.dtype = torch.float64, sample_chunk: int | None = None
+    ) -> None:
+        if sample_chunk is not None and sample_chunk < 1:
+            raise ValueError(f"CallableTarget.sample_chunk: must be at least 1 (or None), got {sample_chunk}")
         self.fn = fn
         self.dtype = dtype
+        self.sample_chunk = sample_chunk
         self.num_evals = 0
 
     def log_density(self, z: Tensor) -> Tensor:
@@ -243,14 +254,23 @@ class CallableTarget:
 
     def log_density_and_grad(self, z: Tensor) -> tuple[Tensor, Tensor]:
         S, B, _ = z.shape
-        zm = z.detach().to(self.dtype).requires_grad_(True)
-        with torch.enable_grad():
-            logp = self.log_density(zm)
-            if tuple(logp.shape) != (S, B):
-                raise ValueError(f"target must return log p̃ of shape [S={S}, B={B}], got {list(logp.shape)}")
-            (grad,) = torch.autograd.grad(logp.sum(), zm)
+        chunk = S if self.sample_chunk is None else self.sample_chunk
+        values, grads = [], []
+        for zc in z.detach().split(max(chunk, 1), dim=0):
+            zm = zc.to(self.dtype).requires_grad_(True)
+            with torch.enable_grad():
+                logp = self.log_density(zm)
+                if tuple(logp.shape) != (zc.shape[0], B):
+                    raise ValueError(
+                        f"target must return log p̃ of shape [S={zc.shape[0]}, B={B}], got {list(logp.shape)}"
+                    )
+                (grad,) = torch.autograd.grad(logp.sum(), zm)
+            values.append(logp.detach().to(torch.float64))
+            grads.append(grad.to(torch.float64))
         self.num_evals += S * B
-        return logp.detach().to(torch.float64), grad.to(torch.float64)
+        if len(values) == 1:
+            return values[0], grads[0]
+        return torch.cat(values), torch.cat(grads)
 
 
 class GradientTarget:

@@ -296,3 +296,21 @@ def test_defaults_are_the_reference_prodmp() -> None:
         tau_from_logit(torch.zeros(1))
     with pytest.raises(ValueError, match="basis"):
         ProDMP(tau_min=TAU_MIN, basis="space")
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_forced_part_equals_the_basis_times_the_weights_with_its_gradients(shared):
+    p = ProDMP(num_basis=6, tau_min=0.3, num_grid=2049).double()
+    g = torch.Generator().manual_seed(3)
+    tau = (0.3 + 3 * torch.rand(4, 5, 1 if shared else 2, generator=g, dtype=torch.float64)).requires_grad_(True)
+    times = torch.rand(7, generator=g, dtype=torch.float64) * 1.2 - 0.1  # some before 0, some beyond the grid
+    w = torch.randn(4, 5, 2, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    s = (times / tau.unsqueeze(-1)).clamp(0.0, p.s_max)
+    ref = (p.weight_basis(s) @ w.unsqueeze(-1)).squeeze(-1)  # [4, 5, 2, 7] by broadcasting over the DOFs
+    out = p.forced(s, w)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    up = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+    g_ref = torch.autograd.grad((ref * up).sum(), (tau, w), retain_graph=True)
+    g_out = torch.autograd.grad((out * up).sum(), (tau, w))
+    for a, b in zip(g_out, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

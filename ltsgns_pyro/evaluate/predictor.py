@@ -25,7 +25,7 @@ from typing import Protocol
 
 import torch
 
-from inference import GMMGuide, SemtruxConfig
+from inference import CallableTarget, GMMGuide, SemtruxConfig
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskBatch, apply_prescribed
@@ -58,8 +58,22 @@ class Predictor(Protocol):
     def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction: ...
 
 
-def fast_target(model: LTSGNS, batch: TaskBatch, sigma: float, encoding: object | None = None):
-    """``z -> log p̃(z)`` as ``model.target(batch, sigma)``, taking z on the CPU (the guide's side) to the model's
+#: Cache-sized pieces of a target evaluation: at most this many (sample, node) rows through the decoder and
+#: this many (sample, node, context frame) ProDMP queries per chunk. Measured on a tissue batch (10 tasks,
+#: 361 nodes, 60 samples, one core): chunks of ~10 samples were 1.5–1.8× faster than one call at C = 1…30.
+TARGET_CHUNK_ROWS = 2**15
+TARGET_CHUNK_QUERIES = 2**20
+
+
+def target_sample_chunk(batch: TaskBatch) -> int:
+    """Samples per chunk of :func:`fast_target` for ``batch`` (:data:`TARGET_CHUNK_ROWS`, ``..._QUERIES``)."""
+    rows = batch.num_tasks * batch.anchor_pos.shape[-2]
+    return max(1, min(TARGET_CHUNK_ROWS // rows, TARGET_CHUNK_QUERIES // (rows * max(batch.context_size, 1))))
+
+
+def fast_target(model: LTSGNS, batch: TaskBatch, sigma: float, encoding: object | None = None) -> CallableTarget:
+    """``z -> log p̃(z)`` as ``model.target(batch, sigma)`` (a :class:`~inference.CallableTarget` evaluated in
+    chunks of :func:`target_sample_chunk` samples), taking z on the CPU (the guide's side) to the model's
     device and back; ``encoding`` (detached here, so ∇_z never reaches θ) may be reused from the caller."""
     if encoding is None:
         with torch.no_grad():
@@ -72,7 +86,7 @@ def fast_target(model: LTSGNS, batch: TaskBatch, sigma: float, encoding: object 
         zz = z.to(device=p.device, dtype=p.dtype)
         return (prior.log_prob(zz) + model.log_likelihood(batch, zz, enc, sigma)).cpu()
 
-    return log_p_tilde
+    return CallableTarget(log_p_tilde, sample_chunk=target_sample_chunk(batch))
 
 
 class NothingMovesPredictor:

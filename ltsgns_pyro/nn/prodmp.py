@@ -176,6 +176,41 @@ class ProDMP(nn.Module):
         g0, dg = seg[i0].chunk(2, dim=-1)
         return torch.addcmul(g0, frac, dg)
 
+    def forced(self, s: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """The forced part ``Phi(s) @ w`` of the closed form, without materialising ``Phi(s)``.
+
+        With ``s = s_n + f Δs`` on grid segment ``n`` (``weight_basis``), ``Phi(s) @ w = Phi(s_n) @ w
+        + f (ΔPhi_n @ w)``: one gather of the segment rows and one batched product give both terms, and the
+        backward pass needs only ``∂/∂w`` (rows ᵀ @ grad) and ``∂/∂f = ΔPhi_n @ w · grad`` over the DOFs, never a
+        gradient the size of ``Phi(s)`` (``[..., Q, W]``). Same value and slope as ``weight_basis(s) @ w``.
+
+        Args:
+            s: ``[..., Q]`` scaled times, or ``[..., 1, Q]`` with tau shared over a DOF dim of ``weights``.
+            weights: ``[..., W]`` (broadcast against ``s`` without its ``Q``), or ``[..., D, W]`` for the
+                shared case.
+
+        Returns:
+            ``[..., Q]``, or ``[..., D, Q]`` in the shared case.
+        """
+        seg = self._segments(s.dtype)
+        num_basis = self.num_basis
+        pos = s.clamp(0.0, self.s_max) / self.grid_step
+        i0 = pos.detach().floor().long().clamp_(0, seg.shape[0] - 1)
+        frac = pos - i0.to(pos.dtype)
+        rows = seg.index_select(0, i0.reshape(-1))  # [n, 2W]: Phi(s_n), ΔPhi_n
+        q = s.shape[-1]
+        if s.dim() >= 2 and s.shape[-2] == 1 and weights.dim() >= 2:
+            # tau shared over the DOF dim: one [2Q, W] @ [W, D] product per node instead of D broadcast copies
+            rows = rows.view(*s.shape[:-2], 2 * q, num_basis)
+            both = torch.matmul(rows, weights.transpose(-1, -2)).unflatten(-2, (q, 2))  # [..., Q, 2, D]
+            start, slope = both.unbind(-2)  # (unbind: its backward is one stack, not two zero-filled copies)
+            out = torch.addcmul(start, frac.squeeze(-2).unsqueeze(-1), slope)  # [..., Q, D]
+            return out.transpose(-1, -2)
+        rows = rows.view(*s.shape, 2, num_basis)
+        both = (rows * weights.unsqueeze(-2).unsqueeze(-2)).sum(-1)  # [..., Q, 2]
+        start, slope = both.unbind(-1)
+        return torch.addcmul(start, frac, slope)
+
     def _segments(self, dtype: torch.dtype) -> torch.Tensor:
         """``[G-1, 2W]`` table of segment starts and increments in ``dtype`` (cached per dtype)."""
         cache = self.__dict__.setdefault("_segment_cache", {})
@@ -214,12 +249,7 @@ class ProDMP(nn.Module):
         if weights.shape[-1] != self.num_basis:
             raise ValueError(f"weights must end with {self.num_basis} basis weights, got {tuple(weights.shape)}")
         s = (times / tau.unsqueeze(-1)).clamp(0.0, self.s_max)  # [..., Q]
-        phi = self.weight_basis(s)  # [..., Q, W]
-        if s.dim() >= 2 and s.shape[-2] == 1 and weights.dim() >= 2:
-            # tau shared over the DOF dim: one [Q, W] @ [W, D] product per node instead of D broadcast copies
-            forced = torch.matmul(phi.squeeze(-3), weights.transpose(-1, -2)).transpose(-1, -2)  # [..., D, Q]
-        else:
-            forced = (phi @ weights.unsqueeze(-1)).squeeze(-1)  # [..., Q]
+        forced = self.forced(s, weights)
         xi1, xi2 = self.homogeneous(s)
         y0_, g_ = y0.unsqueeze(-1), goal.unsqueeze(-1)
         if self.relative_goal:

@@ -14,7 +14,7 @@ import torch
 from inference import GMMGuide, SemtruxConfig
 from inference.rng import _mix_int, derive_seed, task_normal
 from inference.semtrux import SemtruxState, run_semtrux
-from inference.target import GradientTarget, PyroModelTarget
+from inference.target import CallableTarget, GradientTarget, PyroModelTarget
 from inference.toy_models import make_banana, make_bimodal, make_linear_gaussian
 
 PROBLEMS = {
@@ -99,7 +99,10 @@ def test_guide_reuses_its_model_path_target_for_the_same_arguments():
         looped.update(*prob.args, num_iters=1)
     one = GMMGuide(prob.model, 4, seed=0)
     one.update(*prob.args, num_iters=4)
-    assert torch.equal(looped.means, one.means) and torch.equal(looped.chol, one.chol)
+    # equal up to rounding: between calls the table's tensors are fresh copies, and BLAS may pick other kernels
+    # for other memory layouts (bit-equal on the Intel machines, ~2e-15 apart on an AMD EPYC)
+    torch.testing.assert_close(looped.means, one.means, rtol=0, atol=1e-12)
+    torch.testing.assert_close(looped.chol, one.chol, rtol=0, atol=1e-12)
 
 
 def test_task_normal_matches_a_scalar_splitmix_reference():
@@ -115,3 +118,19 @@ def test_task_normal_matches_a_scalar_splitmix_reference():
         ref = [math.sqrt(-2 * math.log(u[i])) * math.cos(2 * math.pi * u[m + i]) for i in range(m)]
         ref += [math.sqrt(-2 * math.log(u[i])) * math.sin(2 * math.pi * u[m + i]) for i in range(m)]
         torch.testing.assert_close(out[b], torch.tensor(ref[:n], dtype=torch.float64), rtol=1e-14, atol=1e-14)
+
+
+def test_a_chunked_callable_target_is_the_same_function():
+    prob = make_linear_gaussian(3, 4, 4, 0.5, seed=1)
+    fn = PyroModelTarget(prob.model, prob.args).log_density
+    z = torch.randn(10, 3, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    whole = CallableTarget(fn)
+    lp, grad = whole.log_density_and_grad(z)
+    for chunk in (1, 3, 10, 25):
+        t = CallableTarget(fn, sample_chunk=chunk)
+        lp_c, grad_c = t.log_density_and_grad(z)
+        torch.testing.assert_close(lp_c, lp, rtol=1e-13, atol=1e-12)
+        torch.testing.assert_close(grad_c, grad, rtol=1e-13, atol=1e-12)
+        assert t.num_evals == whole.num_evals == 30
+    with pytest.raises(ValueError, match="sample_chunk"):
+        CallableTarget(fn, sample_chunk=0)

@@ -173,17 +173,20 @@ def test_sample_reuse_variant_converges():
     assert (mean - prob.mean).abs().max() < 1e-4 and (cov - prob.cov).abs().max() < 1e-4
 
 
-def test_bimodal_posterior_gets_both_modes_like_nuts():
+def test_bimodal_posterior_gets_both_modes_in_the_exact_proportions():
+    # Compared with the exact posterior's samples, not with NUTS: one short NUTS chain rarely crosses between the
+    # two modes, so its mode weights depend on the floating-point path of the machine (seen: 0.49-0.73 on an AMD
+    # EPYC for an exact 0.5); within a mode (|z_0|) NUTS and SEMTRUX are both checked against the exact samples.
     prob = make_bimodal(num_tasks=4, dim=3, sigma_sq=0.5, y_sq=1.0, seed=0)
     guide = fitted(prob, SemtruxConfig(num_components=3, dim=3), 80, 4)
     z = guide.sample_latent(20000, generator=torch.Generator().manual_seed(0))
     pos = (z[..., 0] > 0).double().mean(0)
-    assert torch.all((pos > 0.3) & (pos < 0.7)), pos
-    nuts = nuts_posterior(prob.model, prob.args, num_samples=300, warmup_steps=200, seed=0).samples
-    nuts_pos = (nuts[..., 0] > 0).double().mean(0)
-    assert torch.all((nuts_pos - pos).abs() < 0.2), (pos, nuts_pos)
-    exact_abs = prob.exact_samples(20000)[..., 0].abs().mean(0)
+    exact = prob.exact_samples(20000)
+    exact_pos = (exact[..., 0] > 0).double().mean(0)
+    assert torch.all((exact_pos - pos).abs() < 0.1), (pos, exact_pos)
+    exact_abs = exact[..., 0].abs().mean(0)
     torch.testing.assert_close(z[..., 0].abs().mean(0), exact_abs, atol=0.05, rtol=0)
-    torch.testing.assert_close(nuts[..., 0].abs().mean(0), exact_abs, atol=0.1, rtol=0)
+    nuts = nuts_posterior(prob.model, prob.args, num_samples=300, warmup_steps=200, seed=0).samples
+    torch.testing.assert_close(nuts[..., 0].abs().mean(0), exact_abs, atol=0.1, rtol=0)  # within a mode it agrees
     _, cov = mixture_moments(guide.gmm())
     torch.testing.assert_close(cov[:, 0, 0], prob.cov[:, 0, 0], atol=0.08, rtol=0)
