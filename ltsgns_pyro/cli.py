@@ -149,12 +149,30 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _workers(text: str) -> int:
+    """``experiment --workers``: an integer >= 1."""
+    try:
+        val = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--workers: expected an integer >= 1, got {text!r}") from None
+    if val < 1:
+        raise argparse.ArgumentTypeError(f"--workers: must be >= 1, got {val}")
+    return val
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
-    """Run (or resume) an experiment grid: OUT/results.csv, OUT/summary.md, OUT/figures/."""
+    """Run (or resume) an experiment grid: OUT/results.csv, OUT/summary.md, OUT/figures/; ``--workers N`` runs
+    its cells in N processes (``--threads`` torch threads each). A failed cell of a parallel grid: exit 1."""
     from ltsgns_pyro.experiment import load_experiment, run_experiment
+    from ltsgns_pyro.experiment.runner import CellFailed
 
     torch_threads(args.threads)
-    results = run_experiment(load_experiment(args.file), args.out, progress=not args.quiet)
+    try:
+        results = run_experiment(load_experiment(args.file), args.out, progress=not args.quiet,
+                                 workers=args.workers, threads=args.threads)
+    except CellFailed as e:
+        print(f"ltsgns experiment: error: {e}", file=sys.stderr)
+        return 1
     print(f"results={results} summary={results.parent / 'summary.md'}")
     return 0
 
@@ -203,8 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     x = sub.add_parser("experiment", help="a resumable grid of (method, seed, context type) runs from a TOML file")
     x.add_argument("file", help="experiment TOML (see experiments/)")
     x.add_argument("--out", required=True, help="output folder (results.csv, summary.md, figures/, runs/, data/)")
-    x.add_argument("--threads", type=int, default=None)
-    x.add_argument("--quiet", action="store_true")
+    x.add_argument("--workers", type=_workers, default=1,
+                   help="worker processes running cells in parallel (default 1: this process)")
+    x.add_argument("--threads", type=int, default=None,
+                   help="torch threads per worker (default: torch's; with --workers N, torch's // N)")
+    x.add_argument("--quiet", action="store_true", help="no progress bars (workers never show them)")
     x.set_defaults(func=cmd_experiment)
 
     g = sub.add_parser("generate", help="simulate a data set: DIR/{task}_{train,val,test}.h5")

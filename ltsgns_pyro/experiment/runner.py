@@ -5,24 +5,36 @@ config is refused, naming the first differing field), ``OUT/data/`` (simulated o
 ``OUT/runs/{method}_{context}_s{seed}/`` (checkpoints, evaluation, ``done.json``), ``OUT/results.csv``,
 ``OUT/summary.md`` and ``OUT/figures/``. Killed and restarted, finished runs (with ``done.json``) are skipped,
 unfinished ones resume from their checkpoints, and rows of unfinished runs are dropped before they are re-run.
+
+With ``workers > 1`` (``--workers N``) the parent does the config check, the row drop and the data first, then
+N spawned worker processes take the cells not done (:mod:`ltsgns_pyro.experiment.parallel`), and the parent
+sorts ``results.csv`` into grid order and writes the summary once they all finished. ``OUT/experiment.lock``
+(an ``fcntl.flock`` held for the whole call) refuses a second ``ltsgns experiment`` into the same ``OUT``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from ltsgns_pyro.experiment.config import LTSGNS, ExperimentConfig
-from ltsgns_pyro.experiment.methods import Cell, run_method
-from ltsgns_pyro.experiment.results import append_results, keep_runs, write_text_atomic
+from ltsgns_pyro.experiment.methods import Cell, Runner, run_method
+from ltsgns_pyro.experiment.results import append_results, keep_runs, sort_runs, write_text_atomic
 
 DONE = "done.json"
 FROZEN = "experiment.json"
+LOCK = "experiment.lock"
+
+
+class CellFailed(RuntimeError):
+    """A cell of a parallel grid raised (or its worker died); the message names the cell and the error."""
 
 
 def _first_difference(a: Any, b: Any, path: str = "") -> str | None:
@@ -75,16 +87,60 @@ def ensure_data(cfg: ExperimentConfig, out: Path, progress: bool) -> Path:
     return d
 
 
+def run_cell_into(cfg: ExperimentConfig, cell: Cell, data: Path, out: Path, progress: bool,
+                  run_cell: Runner | None = None) -> int:
+    """Run one cell into ``OUT/runs/KEY``, append its rows to ``OUT/results.csv``, then write its ``done.json``
+    (the order that makes a kill anywhere resumable); returns the number of rows. Workers call it too."""
+    run_dir = out / "runs" / cell.key
+    t0 = time.perf_counter()
+    rows = (run_cell or run_method)(cfg, cell, data, run_dir, progress)
+    append_results(out / "results.csv", rows)
+    write_text_atomic(run_dir / DONE, json.dumps({"rows": len(rows), "wall_s": time.perf_counter() - t0}) + "\n")
+    return len(rows)
+
+
+@contextlib.contextmanager
+def _exclusive(out: Path) -> Iterator[None]:
+    """Hold ``OUT/experiment.lock`` (non-blocking): a second grid run into ``OUT`` is refused, which also makes
+    clearing the claims of a killed parallel run at start safe."""
+    with open(out / LOCK, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"another `ltsgns experiment` is running into {out} (it holds {out / LOCK})") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def run_experiment(
     cfg: ExperimentConfig,
     out_dir: str | os.PathLike,
     progress: bool = False,
     log: Callable[[str], None] = print,
     summarize: bool = True,
+    workers: int = 1,
+    threads: int | None = None,
+    run_cell: Runner | None = None,
 ) -> Path:
-    """Run every cell of the grid not yet done, then write the summary and figures; returns ``results.csv``."""
+    """Run every cell of the grid not yet done, then write the summary and figures; returns ``results.csv``.
+
+    ``workers > 1`` runs the cells in that many spawned processes (:func:`ltsgns_pyro.experiment.parallel.
+    run_parallel`), each with ``threads`` torch threads (default: this process's torch threads // workers) and
+    no progress bars; a failing cell raises :class:`CellFailed` naming it once the other workers stopped.
+    ``run_cell`` replaces :func:`~ltsgns_pyro.experiment.methods.run_method` (tests; with workers it must be
+    importable by module and name)."""
+    if workers < 1:
+        raise ValueError(f"workers: expected an integer >= 1, got {workers}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out):
+        return _run(cfg, out, progress, log, summarize, workers, threads, run_cell)
+
+
+def _run(cfg: ExperimentConfig, out: Path, progress: bool, log: Callable[[str], None], summarize: bool,
+         workers: int, threads: int | None, run_cell: Runner | None) -> Path:
     check_frozen_config(cfg, out)
     results = out / "results.csv"
     runs = out / "runs"
@@ -94,17 +150,23 @@ def run_experiment(
     if dropped:
         log(f"dropped {dropped} rows of unfinished runs from {results}")
     data = ensure_data(cfg, out, progress)
-    for i, cell in enumerate(cells):
-        run_dir = runs / cell.key
-        if cell.key in done:
-            log(f"[{i + 1}/{len(cells)}] {cell.key}: done, skipped")
-            continue
-        t0 = time.perf_counter()
-        log(f"[{i + 1}/{len(cells)}] {cell.key}: {'resuming' if run_dir.exists() else 'starting'}")
-        rows = run_method(cfg, cell, data, run_dir, progress=progress)
-        append_results(results, rows)
-        write_text_atomic(run_dir / DONE, json.dumps({"rows": len(rows), "wall_s": time.perf_counter() - t0}) + "\n")
-        done.add(cell.key)
+    if workers == 1:
+        for i, cell in enumerate(cells):
+            run_dir = runs / cell.key
+            if cell.key in done:
+                log(f"[{i + 1}/{len(cells)}] {cell.key}: done, skipped")
+                continue
+            log(f"[{i + 1}/{len(cells)}] {cell.key}: {'resuming' if run_dir.exists() else 'starting'}")
+            run_cell_into(cfg, cell, data, out, progress, run_cell)
+            done.add(cell.key)
+    else:
+        from ltsgns_pyro.experiment.parallel import run_parallel
+
+        for i, cell in enumerate(cells):
+            if cell.key in done:
+                log(f"[{i + 1}/{len(cells)}] {cell.key}: done, skipped")
+        run_parallel(cfg, out, data, cells, workers, threads, run_cell, log)
+        sort_runs(results, [c.key for c in cells])
     if summarize:
         from ltsgns_pyro.experiment.summary import write_summary
 
