@@ -197,3 +197,16 @@ def test_cli_workers_flag_and_failed_cell_exit_code(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("ltsgns experiment: error: cell ltsgns_") and "cell ltsgns_mesh_s0 failed in worker" in err
     assert "plate_train.h5" in err
+
+
+def test_second_grid_run_into_the_same_folder_is_refused(tmp_path):
+    from ltsgns_pyro.experiment.runner import _exclusive
+
+    cfg = _fake_cfg(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    with _exclusive(out), pytest.raises(ValueError, match="another `ltsgns experiment` is running into"):
+        run_experiment(cfg, out, log=lambda s: None, summarize=False, run_cell=fake_cell)
+    assert not (out / "results.csv").exists()
+    got = run_experiment(cfg, out, log=lambda s: None, summarize=False, run_cell=fake_cell)  # lock released
+    assert read_results(got) == _expected(cfg)
