@@ -27,7 +27,12 @@ fairly (the page cache holding the files is not process memory in either mode); 
 torch imported is reported as ``base_mb``. Throughput is batches over seconds of iteration; construction
 (eager: reading every trajectory; lazy: building the store) is shown separately as ``open_s``. The last
 line compares the epochs after the first, where both modes have every graph built (the same warm-up),
-for the large set; epoch 0 and whole-run ratios are printed above it. Timing is printed, never asserted::
+for the large set; epoch 0 and whole-run ratios are printed above it. Without workers (the default on a
+machine of 2 CPUs) the iterating thread does all the work, and the last line counts its CPU seconds
+(``time.thread_time``), so another process on the same core does not skew one mode's rate more than the
+other's (the modes run one after the other); wall-clock rates are in the table and the line above. With
+workers it counts wall seconds. Both files are in the page cache (just generated): a CPU-time rate does not
+count waits for a disk. Timing is printed, never asserted::
 
     eager_mb=A lazy_mb=B lazy_batches_per_s=C eager_batches_per_s=D
 
@@ -128,14 +133,15 @@ def child(mode: str, path: str, epochs: int, workers: int, cache_mb: float) -> d
         loader = None if mode == "eager" else BatchLoader(ts, num_workers=workers)
         t1 = time.perf_counter()
         batches = tasks = 0
-        epoch_s, epoch_batches = [], []
+        epoch_s, epoch_cpu, epoch_batches = [], [], []
         for epoch in range(epochs):
-            te, nb = time.perf_counter(), batches
+            te, ce, nb = time.perf_counter(), time.thread_time(), batches
             it = ts.train_batches(epoch) if mode == "eager" else loader.train(epoch)
             for b in it:
                 batches += 1
                 tasks += b.num_tasks
             epoch_s.append(time.perf_counter() - te)
+            epoch_cpu.append(time.thread_time() - ce)
             epoch_batches.append(batches - nb)
         t2 = time.perf_counter()
     store = getattr(ts, "store", None)
@@ -150,6 +156,7 @@ def child(mode: str, path: str, epochs: int, workers: int, cache_mb: float) -> d
         batches=batches,
         tasks=tasks,
         epoch_s=epoch_s,
+        epoch_cpu=epoch_cpu,
         epoch_batches=epoch_batches,
     )
 
@@ -211,18 +218,19 @@ def main() -> None:
         f"{args.workers} DataLoader workers (machine shared and loaded: timings are noisy)"
     )
     cols = ("trajs", "mode", "file_mb", "store_mb", "base_mb", "peak_mb", "open_s", "batches", "batch/s", "ep0 b/s")
-    widths = (6, 6, 8, 8, 8, 8, 7, 8, 8, 8, 10)
-    print(" ".join(f"{c:>{w}}" for c, w in zip((*cols, "later b/s"), widths, strict=True)))
+    widths = (6, 6, 8, 8, 8, 8, 7, 8, 8, 8, 10, 10)
+    print(" ".join(f"{c:>{w}}" for c, w in zip((*cols, "later b/s", "later cpu"), widths, strict=True)))
     for r in rows:
         print(
             f"{r['trajectories']:>6} {r['mode']:>6} {r['file_mb']:>8.1f} {r['store_mb']:>8.1f} {r['base_mb']:>8.0f} "
             f"{r['peak_mb']:>8.0f} {r['open_s']:>7.2f} {r['batches']:>8} {rate(r):>8.1f} {first_rate(r):>8.1f} "
-            f"{later_rate(r):>10.1f}"
+            f"{later_rate(r):>10.1f} {later_rate(r, 'epoch_cpu'):>10.1f}"
         )
     print(
         "open_s: construction (eager: reads every trajectory; lazy: builds the graph store); ep0: the first epoch, "
         "where eager builds every anchor graph; later: eager reuses its graphs (kept without bound), lazy reads "
-        "them from the store, lazyb rebuilds them; lazy0: lazy without workers"
+        "them from the store, lazyb rebuilds them; lazy0: lazy without workers; later cpu: later epochs' batches per "
+        "CPU second of the iterating thread (all the work without workers; independent of other load on the core)"
     )
     pick = {(r["trajectories"], r["mode"]): r for r in rows}
     big = base * args.factor
@@ -236,9 +244,16 @@ def main() -> None:
         f"{with_open(lz) / with_open(e):.2f} counting construction; without the store "
         f"{later_rate(pick[big, 'lazyb']) / later_rate(e):.2f} in later epochs"
     )
+    clock = "epoch_cpu" if args.workers == 0 else "epoch_s"
+    print(
+        f"later epochs, large set, lazy/eager: {later_rate(lz, 'epoch_cpu') / later_rate(e, 'epoch_cpu'):.2f} per CPU "
+        f"second, {later_rate(lz) / later_rate(e):.2f} per wall second; the last line counts "
+        + ("CPU seconds of the iterating thread (no workers: it does all the work)" if args.workers == 0
+           else "wall seconds (the work is spread over worker processes)")
+    )
     print(
         f"eager_mb={e['peak_mb']:.1f} lazy_mb={lz['peak_mb']:.1f} "
-        f"lazy_batches_per_s={later_rate(lz):.2f} eager_batches_per_s={later_rate(e):.2f}"
+        f"lazy_batches_per_s={later_rate(lz, clock):.2f} eager_batches_per_s={later_rate(e, clock):.2f}"
     )
 
 
@@ -252,9 +267,10 @@ def first_rate(r: dict) -> float:
     return r["epoch_batches"][0] / r["epoch_s"][0]
 
 
-def later_rate(r: dict) -> float:
-    """Batches per second in the epochs after the first."""
-    return sum(r["epoch_batches"][1:]) / sum(r["epoch_s"][1:]) if len(r["epoch_s"]) > 1 else float("nan")
+def later_rate(r: dict, clock: str = "epoch_s") -> float:
+    """Batches per second in the epochs after the first: wall seconds (``epoch_s``) or CPU seconds of the
+    iterating thread (``epoch_cpu``)."""
+    return sum(r["epoch_batches"][1:]) / sum(r[clock][1:]) if len(r[clock]) > 1 else float("nan")
 
 
 if __name__ == "__main__":

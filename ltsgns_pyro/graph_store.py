@@ -95,6 +95,8 @@ class GraphStore:
                 raise RuntimeError(f"GraphStore: {self._meta_path} unreadable right after writing it")
         self._fd: int | None = None
         self._pid: int | None = None
+        self._np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+        self._types = _node_types(self.num_nodes, self.num_mesh)
 
     def _load(self) -> bool:
         try:
@@ -154,30 +156,36 @@ class GraphStore:
         )
 
     def batch(self, traj_index: Sequence[int], anchors: Sequence[int]) -> Graph:
-        """The batch ``batch_graphs([graph(t, a) ...])`` of the stored graphs, bit for bit."""
-        rows = self.index[np.asarray(traj_index, np.int64) * self.num_anchors + np.asarray(anchors, np.int64)]
+        """The batch ``batch_graphs([graph(t, a) ...])`` of the stored graphs, bit for bit: one ``preadv`` per
+        graph straight into the batch's three buffers (byte slices of flat views, the bytes per graph known
+        from the index, so the loop does nothing else), then one pass that widens and shifts the edge index."""
+        ids = np.asarray(traj_index, np.int64) * self.num_anchors + np.asarray(anchors, np.int64)
+        rows = self.index[ids]
         b, n = len(rows), self.num_nodes
         edges = rows[:, 1]
-        total = int(edges.sum())
-        np_dtype = torch.empty(0, dtype=self.dtype).numpy().dtype
+        end = np.cumsum(edges)
+        total = int(end[-1]) if b else 0
+        np_dtype = self._np_dtype
         index = np.empty((total, 2), np.int32)
         efeat = np.empty((total, self.edge_dim), np_dtype)
         nfeat = np.empty((b * n, self.node_dim), np_dtype)
-        fd, first = self._descriptor(), 0
-        for k, (offset, e) in enumerate(rows.tolist()):
-            bufs = [index[first : first + e], efeat[first : first + e], nfeat[k * n : (k + 1) * n]]
-            want = sum(x.nbytes for x in bufs)
-            if os.preadv(fd, bufs, offset) != want:
-                raise OSError(f"GraphStore: short read in {self.path} (file changed or truncated?)")
-            first += e
-        shift = np.repeat(np.arange(b, dtype=np.int64) * n, edges)
-        edge_index = torch.from_numpy(np.ascontiguousarray(index.T, dtype=np.int64) + shift)
-        types = _node_types(n, self.num_mesh)
+        iv, ev, nv = (memoryview(x).cast("B") for x in (index, efeat, nfeat))
+        erow, nbytes = self.edge_dim * np_dtype.itemsize, n * self.node_dim * np_dtype.itemsize
+        fd, preadv = self._descriptor(), os.preadv
+        spans = zip(rows[:, 0].tolist(), (end - edges).tolist(), end.tolist(), strict=True)
+        got = [
+            preadv(fd, (iv[8 * a : 8 * z], ev[erow * a : erow * z], nv[nbytes * k : nbytes * (k + 1)]), offset)
+            for k, (offset, a, z) in enumerate(spans)
+        ]
+        if b and (np.asarray(got) != edges * (8 + erow) + nbytes).any():
+            raise OSError(f"GraphStore: short read in {self.path} (file changed or truncated?)")
+        edge_index = np.empty((2, total), np.int64)
+        np.add(index.T, np.repeat(np.arange(b, dtype=np.int64) * n, edges), out=edge_index)
         return Graph(
             node_features=torch.from_numpy(nfeat),
-            edge_index=edge_index,
+            edge_index=torch.from_numpy(edge_index),
             edge_features=torch.from_numpy(efeat),
-            node_type=types.repeat(b),
+            node_type=self._types.repeat(b),
             node_ptr=torch.arange(b + 1) * n,
             num_mesh_nodes=torch.full((b,), self.num_mesh, dtype=torch.long),
         )

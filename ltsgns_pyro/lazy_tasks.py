@@ -37,7 +37,7 @@ import h5py
 import numpy as np
 import torch
 
-from ltsgns_pyro.data.hdf5 import DatasetError, RawLayout, TrajectoryFile, read_raw
+from ltsgns_pyro.data.hdf5 import DatasetError, RawLayout, TrajectoryFile
 from ltsgns_pyro.data.lru import ByteLRU, nbytes
 from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import AnchorGraphBuilder, Graph, split_graphs
@@ -146,6 +146,15 @@ class LazyTaskSet(TaskSet):
                     f"trajectory 0 has {want['mesh_pos']}/{want[kin]}: one task family needs one mesh size and length"
                 )
         self._configure(first, graphs, num_anchors, point_noise, num_points, dtype)
+        # the batch gather's tables (filled at each trajectory's first read): byte offset of the mesh positions
+        # where they lie in the file as one run of rows (-1: unknown or not so), index of the prescribed mask
+        self._mesh_shape = first.mesh_pos.shape
+        self._mesh_at = np.full(len(self), -1, np.int64)
+        self._mask_of = np.full(len(self), -1, np.int16)
+        self._masks: list[np.ndarray] = []  # the distinct masks (by identity: one per shared topology)
+        self._mask_table = np.zeros((0, first.mesh_pos.shape[1]), bool)
+        self._center_row = np.tile(self.file.normalization.center, first.mesh_pos.shape[1])  # [N * D]
+        self._scratch: np.ndarray | None = None
         self.store: GraphStore | None = None
         if graph_store is not None and graph_store is not False:
             if not isinstance(self.graphs, AnchorGraphBuilder):
@@ -223,6 +232,8 @@ class LazyTaskSet(TaskSet):
             if record is None:
                 tr = self._share(self.file.read(traj, self._handle()))
                 layouts = self.file.position_layouts(traj, self._handle())
+                if layouts is not None:
+                    self._index_positions(traj, tr, layouts[0])
                 empty = np.empty((0, *tr.mesh_pos.shape[1:])), np.empty((0, *tr.collider_pos.shape[1:]))
                 self.static_cache.put(traj, _Record(replace(tr, mesh_pos=empty[0], collider_pos=empty[1]), layouts))
                 return tr
@@ -235,6 +246,25 @@ class LazyTaskSet(TaskSet):
             return replace(record.traj, mesh_pos=mesh, collider_pos=kinematic)
 
         return self.cache.get_or_make(traj, load)
+
+    def _index_positions(self, traj: int, tr: Trajectory, mesh: RawLayout) -> None:
+        """Enter trajectory ``traj`` in the batch gather's tables: the file offset of its mesh positions if
+        they are float64 rows of the set's shape in one run (chunks in row order, back to back) and the index
+        of its prescribed mask among the topologies' (an own mask beyond :data:`MAX_TOPOLOGIES`: not entered)."""
+        base, row = mesh.pieces[0][0], int(np.prod(mesh.shape[1:])) * mesh.dtype.itemsize
+        if mesh.shape != self._mesh_shape or mesh.dtype != np.float64:
+            return
+        if any(offset != base + first * row for offset, _, first, _ in mesh.pieces):
+            return
+        mask = tr.prescribed_mask
+        k = next((k for k, m in enumerate(self._masks) if m is mask), None)
+        if k is None:
+            if len(self._masks) >= MAX_TOPOLOGIES:
+                return
+            self._masks.append(mask)
+            self._mask_table = np.stack(self._masks)
+            k = len(self._masks) - 1
+        self._mesh_at[traj], self._mask_of[traj] = base, k
 
     def _trajectory(self, traj: int) -> Trajectory:
         return self._entry(traj)
@@ -256,38 +286,56 @@ class LazyTaskSet(TaskSet):
     def _gather_frames(
         self, traj_index: Sequence[int], sels: Sequence[Sequence]
     ) -> tuple[list[np.ndarray], list[Trajectory] | None, np.ndarray]:
-        """As :meth:`TaskSet._gather_frames`; with a graph store (no trajectory needed for the graphs), a
-        trajectory that is not cached but whose static entry is gives only its mesh positions, one plain
-        read, and only the selected frames are normalised (the same operations, so the same bits)."""
+        """As :meth:`TaskSet._gather_frames`; with a graph store (no trajectory needed for the graphs) in a
+        few vectorised steps, the same bits. For each task, the rows from its first to its last selected frame
+        are read in world units with one ``os.preadv`` into a reused scratch buffer (at the offset entered by
+        :meth:`_index_positions` when the trajectory was first read and validated); each selection is
+        gathered from it with one fancy index, normalised in place (the operations of ``Normalization.apply``,
+        the centre tiled over a row so the inner loop is a whole row) and checked for NaN/Inf; the masks are
+        one gather from the mask table. Trajectories that plain reads cannot fetch this way take the generic
+        path."""
         if self.store is None:
             return super()._gather_frames(traj_index, sels)
-        rows: dict[int, tuple[np.ndarray, bool]] = {}  # traj -> (positions, normalised?)
-        masks: dict[int, np.ndarray] = {}  # traj -> prescribed-node mask (from the trajectory or its static entry)
-        for i in traj_index:
-            if i in rows:
-                continue
-            tr = self.cache.get(i)
-            record = self.static_cache.get(i) if tr is None else None
-            if tr is None and (record is None or record.layouts is None):
-                tr = self._trajectory(i)
-            if tr is not None:
-                rows[i] = tr.mesh_pos, True
-                masks[i] = tr.prescribed_mask
-            else:
-                rows[i] = read_raw(self._descriptor(), record.layouts[0]), False  # world units
-                masks[i] = record.traj.prescribed_mask
-        norm = self.file.normalization
+        b = len(traj_index)
+        at, mask_of = self._mesh_at[traj_index], self._mask_of[traj_index]
+        if (at < 0).any() or (mask_of < 0).any():
+            for i in sorted({traj_index[k] for k in np.flatnonzero((at < 0) | (mask_of < 0)).tolist()}):
+                self._entry(i)  # first read of the trajectory: validates it, enters it in the tables
+            at, mask_of = self._mesh_at[traj_index], self._mask_of[traj_index]
+            if (at < 0).any() or (mask_of < 0).any():
+                return super()._gather_frames(traj_index, sels)
+        picks = [np.asarray(sel, dtype=np.intp) for sel in sels]
+        frames = np.concatenate([k.reshape(b, -1) for k in picks], axis=1)
+        lo = frames.min(1)
+        count = frames.max(1) + 1 - lo
+        start = np.cumsum(count) - count
+        scratch = self._scratch_rows(int(start[-1] + count[-1]) if b else 0)
+        row = scratch.shape[1] * scratch.itemsize
+        fd = self._descriptor()
+        for offset, a, n, s in zip(at.tolist(), lo.tolist(), count.tolist(), start.tolist(), strict=True):
+            if os.preadv(fd, [scratch[s : s + n]], offset + a * row) != n * row:
+                raise DatasetError(f"{self.file.path}: short read at byte {offset + a * row}: the file was truncated")
+        base = start - lo  # scratch row of frame f of task t: base[t] + f
+        norm, shape = self.file.normalization, self._mesh_shape[1:]
+        center = self._center_row
         out = []
-        for sel in sels:
-            frames = []
-            for i, k in zip(traj_index, sel, strict=True):
-                pos, done = rows[i]
-                x = pos[k] if done else norm.apply(pos[k])
-                if not (done or np.isfinite(x).all()):
-                    raise DatasetError(f"{self.file.path}: trajectory {i}: positions contain NaN or Inf")
-                frames.append(x)
-            out.append(np.stack(frames))
-        return out, None, np.stack([masks[i] for i in traj_index])
+        for k in picks:
+            x = scratch[base.reshape(-1, *(1,) * (k.ndim - 1)) + k]  # fresh array [B, ...selection, N * D]
+            np.subtract(x, center, out=x)
+            np.divide(x, norm.scale, out=x)
+            if not np.isfinite(x).all():
+                bad = int(np.flatnonzero(~np.isfinite(x).reshape(b, -1).all(1))[0])
+                raise DatasetError(f"{self.file.path}: trajectory {traj_index[bad]}: positions contain NaN or Inf")
+            out.append(x.reshape(*x.shape[:-1], *shape))
+        return out, None, self._mask_table[mask_of]
+
+    def _scratch_rows(self, rows: int) -> np.ndarray:
+        """A reused float64 buffer of ``rows`` mesh-position rows (``N * D`` values each) for a batch's raw
+        reads: grown to the largest batch seen (at most a batch's frames), so reads do not fault in fresh pages."""
+        width = int(np.prod(self._mesh_shape[1:]))
+        if self._scratch is None or self._scratch.shape[0] < rows:
+            self._scratch = np.empty((rows, width))
+        return self._scratch[:rows]
 
     def _cached_graph(self, key: tuple[int, int]) -> Graph | None:
         if self.keeps_graphs is False or self.graph_cache.limit_bytes == 0:
@@ -331,7 +379,7 @@ class LazyTaskSet(TaskSet):
     def __getstate__(self) -> dict:
         """Pickled without the file handle and with an empty cache (a worker process reads for itself)."""
         state = dict(self.__dict__)
-        state["_h5"], state["_fd"], state["_h5_pid"] = None, None, None
+        state["_h5"], state["_fd"], state["_h5_pid"], state["_scratch"] = None, None, None, None
         for name in ("cache", "static_cache", "graph_cache"):
             state[name] = ByteLRU(getattr(self, name).limit_bytes)
         del state["family"]  # the registry entry (holds a mappingproxy); looked up again on unpickling

@@ -58,7 +58,7 @@ class BatchLoader:
 
     def __init__(self, taskset: TaskSet, num_workers: int = 2, prefetch_factor: int = 4) -> None:
         _check(num_workers, prefetch_factor)
-        self.taskset = taskset
+        self.taskset, self.num_workers = taskset, num_workers
         self._sampler = _PlanSampler()
         extra = {}
         if num_workers > 0:
@@ -69,7 +69,10 @@ class BatchLoader:
         )
 
     def batches(self, plan: Sequence[BatchSpec]) -> Iterator[TaskBatch]:
-        """The batches of ``plan`` in order."""
+        """The batches of ``plan`` in order (without workers, built directly: the ``DataLoader``'s in-process
+        iterator would only add its per-batch bookkeeping)."""
+        if self.num_workers == 0:
+            return (spec.build(self.taskset) for spec in list(plan))
         self._sampler.plan = list(plan)
         return iter(self._loader)
 

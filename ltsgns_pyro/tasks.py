@@ -497,7 +497,7 @@ class TaskSet:
         a_t = torch.as_tensor(anchors, dtype=torch.long)
         c_t = torch.as_tensor(ctx)
         tgt = None if target_steps is None else torch.as_tensor(list(target_steps), dtype=torch.long)
-        sels = [anchors] + ([list(ctx)] if self.context == "mesh" else [])
+        sels = [anchors] + ([ctx] if self.context == "mesh" else [])
         sels += [] if tgt is None else [[tgt.numpy()] * len(traj_index)]
         # only the frames the batch needs, gathered in float64 and cast like torch.as_tensor(mesh_pos, dtype)
         arrays, trajs, masks = self._gather_frames(traj_index, sels)

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from ltsgns_pyro.data.generate import generate_dataset
-from ltsgns_pyro.data.hdf5 import CHUNK_BYTES, TrajectoryFile, chunk_shape, raw_layout, read_raw
+from ltsgns_pyro.data.hdf5 import CHUNK_BYTES, DatasetError, TrajectoryFile, chunk_shape, raw_layout, read_raw
 from ltsgns_pyro.data.lru import ByteLRU, nbytes
 from ltsgns_pyro.graph import batch_graphs, split_graphs
 from ltsgns_pyro.lazy_tasks import RECORD_BYTES, LazyTaskSet
@@ -273,3 +273,48 @@ def test_pickled_lazy_set_reopens_the_file_with_an_empty_cache(data):
     clone = pickle.loads(pickle.dumps(lazy))  # what a spawned DataLoader worker receives
     assert clone.cache_info()["entries"] == 0 and clone.cache_info()["limit_bytes"] == lazy.cache_info()["limit_bytes"]
     assert_same(first, next(iter(clone.train_batches(0))))
+
+
+def test_graph_store_gather_reads_only_raw_rows_and_equals_eager(data, monkeypatch):
+    """With a graph store, batches after a trajectory's first read come from plain row reads at the offsets
+    in the gather tables (no h5py, no whole-trajectory read), with or without a cache, bit for bit."""
+    eager = TaskSet(TrajectoryFile(data["train"]), num_anchors=10)
+    for cache_mb in (0.0, 0.3):
+        lazy = LazyTaskSet(data["train"], cache_mb=cache_mb, num_anchors=10, graph_store=True)
+        for a, b in zip(eager.train_batches(0, seed=6), lazy.train_batches(0, seed=6), strict=True):
+            assert_same(a, b, f"cache_mb={cache_mb} epoch=0")  # first reads (or the store's build) fill the tables
+        with h5py.File(data["train"]) as f:
+            want = [raw_layout(f[f"traj_{i:05d}/mesh_pos"]).pieces[0][0] for i in range(4)]
+        assert lazy._mesh_at.tolist() == want and lazy._mask_of.tolist() == [0] * 4
+        with monkeypatch.context() as m:
+            for name in ("read", "read_positions", "read_positions_raw"):
+                m.setattr(lazy.file, name, lambda *a, name=name: pytest.fail(f"{name} where row reads suffice"))
+            m.setattr(lazy, "_entry", lambda *a: pytest.fail("a trajectory read where row reads suffice"))
+            for a, b in zip(eager.train_batches(1, seed=6), lazy.train_batches(1, seed=6), strict=True):
+                assert_same(a, b, f"cache_mb={cache_mb} epoch=1")
+        # rows of a batch's tasks only: from each task's anchor to its last context frame
+        b = next(iter(lazy.train_plan(0, seed=6)))
+        lazy._gather_frames(list(b.traj_index), [list(b.anchors), b.context_steps])
+        need = int(sum(ctx.max() + 1 - a for a, ctx in zip(b.anchors, b.context_steps, strict=True)))
+        assert lazy._scratch.shape[0] >= need and lazy._scratch.shape[1] == 81 * 2
+    test, want = LazyTaskSet(data["test"], cache_mb=0.0, graph_store=True), TaskSet(TrajectoryFile(data["test"]))
+    for a, b in zip(want.test_batches(5, batch_size=2), test.test_batches(5, batch_size=2), strict=True):
+        assert_same(a, b)
+
+
+def test_graph_store_gather_detects_corrupt_and_truncated_positions(data, tmp_path):
+    path = tmp_path / "copy.h5"
+    path.write_bytes(data["train"].read_bytes())
+    lazy = LazyTaskSet(path, cache_mb=0.0, num_anchors=10, graph_store=tmp_path / "store")
+    row = 81 * 2 * 8
+    fd = os.open(path, os.O_WRONLY)
+    try:  # frame 12 of trajectory 2 turns NaN after the set validated it
+        os.pwrite(fd, np.full(81 * 2, np.nan).tobytes(), int(lazy._mesh_at[2]) + 12 * row)
+    finally:
+        os.close(fd)
+    with pytest.raises(DatasetError, match="trajectory 2: positions contain NaN or Inf"):
+        lazy.make_batch([1, 2], [0, 9], np.array([[5], [12]]), id_space="train")
+    lazy.make_batch([1, 2], [0, 9], np.array([[5], [11]]), id_space="train")  # frames it does not read are fine
+    os.truncate(path, int(lazy._mesh_at[3]) + row)
+    with pytest.raises(DatasetError, match="short read"):
+        lazy.make_batch([3], [0], np.array([[40]]), id_space="train")
