@@ -17,13 +17,17 @@ for bit. ``cache_mb`` megabytes are split between three :class:`~ltsgns_pyro.dat
 * ``trajectories`` (the rest): decoded trajectories (normalised float64 positions).
 
 With ``graph_store`` the anchor graphs are built once into a :class:`~ltsgns_pyro.graph_store.GraphStore`
-file and read back per batch; a batch then needs only the mesh positions of its trajectories (one plain
-read of an uncached trajectory, only the used frames normalised) and the graph share goes to trajectories.
+file and read back per batch, and the graph share goes to trajectories. A batch then needs no trajectory,
+only some rows of mesh positions: each task's rows from its anchor to its last used frame are read with one
+plain ``os.preadv`` at an offset kept in a per-trajectory table (with the index of its prescribed mask;
+filled when the trajectory is first read and validated), gathered, normalised and checked vectorised
+(:meth:`LazyTaskSet._gather_frames`), about as cheap per batch as the eager set's in-memory gather.
 
-Memory use is the cache bound plus one batch and libhdf5's metadata cache of the open file (bounded to
-:data:`HDF5_METADATA_BYTES`), whatever the size of the data set (and the file's list of trajectory group
-names). Each process (``DataLoader`` worker) opens the file itself and keeps
-its own cache.
+Memory use is the cache bound plus one batch (and the reused scratch buffer of its raw rows), the gather
+tables (10 bytes per trajectory, next to the graph store's index of 16 bytes per graph) and libhdf5's
+metadata cache of the open file (bounded to :data:`HDF5_METADATA_BYTES`), whatever the size of the data set
+(and the file's list of trajectory group names). Each process (``DataLoader`` worker) opens the file itself
+and keeps its own cache.
 """
 
 from __future__ import annotations
