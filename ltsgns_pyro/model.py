@@ -37,7 +37,7 @@ from pyro.nn import PyroModule
 from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import GraphSpec, mesh_node_index
 from ltsgns_pyro.likelihood import chamfer_log_factor, gaussian_log_likelihood
-from ltsgns_pyro.nn import MessagePassingNetwork, NodeDecoder, ProDMP, TrajectoryHead
+from ltsgns_pyro.nn import MessagePassingNetwork, NodeDecoder, ProDMP, ProDMPParameters, TrajectoryHead
 from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskBatch
 
@@ -210,13 +210,30 @@ class LTSGNS(PyroModule):
         if batch.context_size == 0:
             return torch.zeros(z.shape[:-1], dtype=z.dtype, device=z.device)
         encoding = encoding if encoding is not None else self.encode(batch)
-        pred = self.trajectory(encoding, z, batch.anchor_pos, batch.context_times)  # [..., B, C, N, D]
+        nodes = self._context_nodes(batch)
+        if nodes is not None:
+            encoding = Encoding(encoding.h[:, nodes])
+        anchor = batch.anchor_pos if nodes is None else batch.anchor_pos[:, nodes]
+        pred = self.trajectory(encoding, z, anchor, batch.context_times)  # [..., B, C, N | Ns, D]
         return self._context_log_factor(batch, pred, sigma)
 
+    @staticmethod
+    def _context_nodes(batch: TaskBatch) -> torch.Tensor | None:
+        """The mesh nodes the context term reads: None (all) for mesh context, ``batch.surface_nodes`` for point
+        clouds unless that is every node. The decoder and ProDMP act per node, so decoding only these nodes
+        (slicing ``h`` and the anchor state first) gives exactly the surface predictions of the full decode."""
+        if batch.context_pos is not None or len(batch.surface_nodes) == batch.anchor_pos.shape[-2]:
+            return None
+        return batch.surface_nodes.to(batch.anchor_pos.device)
+
     def _context_log_factor(self, batch: TaskBatch, pred: torch.Tensor, sigma: float) -> torch.Tensor:
+        """The context term (SPEC §5) of ``pred [..., B, C, N', D]``: the predictions at :meth:`_context_nodes`
+        (for point clouds N' = Ns surface nodes, or all N nodes when the surface is the whole mesh)."""
         if batch.context_pos is not None:
             return gaussian_log_likelihood(pred, batch.context_pos, sigma)
-        return chamfer_log_factor(pred[..., batch.surface_nodes, :], batch.point_clouds, batch.point_mask, sigma)
+        if pred.shape[-2] != len(batch.surface_nodes):
+            pred = pred[..., batch.surface_nodes, :]
+        return chamfer_log_factor(pred, batch.point_clouds, batch.point_mask, sigma)
 
     # ---- the Pyro model ----------------------------------------------------------------------------------
     def task_plate(self, batch: TaskBatch, *args: Any, **kwargs: Any) -> pyro.plate:
@@ -260,13 +277,20 @@ class LTSGNS(PyroModule):
             if batch.context_size == 0 and steps is None:
                 return z
             encoding = encoding if encoding is not None else self.encode(batch)
-            params = self.decoder(encoding.h, z.to(encoding.h.dtype))
+            zz = z.to(encoding.h.dtype)
+            # point clouds read only the surface nodes: decode just those when no trajectory needs all (exact)
+            nodes = self._context_nodes(batch) if observe and batch.context_size else None
+            params = self.decoder(encoding.h, zz) if steps is not None or nodes is None else None
             if steps is not None:
                 times = batch.times_of(self._steps(batch, steps).expand(batch.num_tasks, -1))
                 pyro.deterministic("trajectory", self.head(params, batch.anchor_pos, times), event_dim=3)
             if batch.context_size == 0:
                 return z
-            pred = self.head(params, batch.anchor_pos, batch.context_times.to(encoding.h.dtype))
+            if nodes is not None:
+                params = self.decoder(encoding.h[:, nodes], zz) if params is None else ProDMPParameters(
+                    params.weights[..., nodes, :, :], params.goal[..., nodes, :], params.tau[..., nodes])
+            anchor = batch.anchor_pos if nodes is None else batch.anchor_pos[:, nodes]
+            pred = self.head(params, anchor, batch.context_times.to(encoding.h.dtype))
             if not observe:
                 pyro.sample("context", dist.Normal(pred, self.config.sigma).to_event(3))
             elif batch.context_pos is not None:

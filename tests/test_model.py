@@ -13,7 +13,7 @@ from pyro import poutine
 from pyro.infer import Predictive, Trace_ELBO
 
 from ltsgns_pyro.graph import AnchorGraphBuilder
-from ltsgns_pyro.likelihood import chamfer_distance
+from ltsgns_pyro.likelihood import chamfer_distance, chamfer_log_factor
 from ltsgns_pyro.model import LTSGNS, ModelConfig
 from ltsgns_pyro.tasks import TaskSet
 
@@ -67,6 +67,36 @@ def test_target_reuses_encoder_and_matches_the_trace():
     joint = tr.nodes["z"]["log_prob"] + tr.nodes["context"]["log_prob"]
     torch.testing.assert_close(lp[0], joint, rtol=1e-5, atol=1e-3)
     torch.testing.assert_close(lp[0], lp[1])
+
+
+def test_point_cloud_context_decodes_only_the_surface_nodes():
+    """The plate's outline is a strict subset of its nodes; the Chamfer factor of the surface-only decode equals
+    the one of the full decode sliced to the surface, in the target, log_likelihood and the model's factor site,
+    with and without a trajectory site (which still predicts every node)."""
+    ts, model = make("pointcloud", dtype=torch.float64)
+    batch = next(ts.test_batches(4))
+    n_nodes, surface = batch.anchor_pos.shape[1], batch.surface_nodes
+    assert 0 < len(surface) < n_nodes
+    z = torch.randn(5, batch.num_tasks, 8, dtype=torch.float64)
+    enc = model.encode(batch)
+    full = model.trajectory(enc, z, batch.anchor_pos, batch.context_times)  # [5, B, C, N, D]
+    want = chamfer_log_factor(full[..., surface, :], batch.point_clouds, batch.point_mask, model.config.sigma)
+    rows = []
+    hook = model.decoder.register_forward_hook(lambda m, a, out: rows.append(a[0].shape[-2]))
+    got = model.log_likelihood(batch, z, enc)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-9)
+    assert rows == [len(surface)]  # the decoder saw only the surface nodes
+    for steps in (None, torch.tensor([0, 3])):
+        rows.clear()
+        b = replace(batch, target_steps=None, target_pos=None, prescribed_pos=None) if steps is None else batch
+        with pyro.plate("samples", 5, dim=-2):
+            tr = poutine.trace(poutine.condition(model, data={"z": z})).get_trace(b, steps=steps)
+        torch.testing.assert_close(tr.nodes["context"]["fn"].log_factor, want, rtol=1e-12, atol=1e-9)
+        if steps is None:
+            assert rows == [len(surface)]
+        else:
+            assert rows == [n_nodes] and tr.nodes["trajectory"]["value"].shape[-2] == n_nodes
+    hook.remove()
 
 
 def test_prediction_starts_at_the_anchor_state():
