@@ -133,10 +133,32 @@ def nearest_both_ways_sampled(
     exhaustively. Where for more than :data:`SPREAD_FRACTION` of the predicted points ``2δ`` exceeds the slack
     ``ρ − |m_j − nearest cloud point|`` (wide samples, e.g. from the prior: many certificates would fail) the dense
     :func:`nearest_both_ways` is used instead. Returns the same as :func:`nearest_both_ways` (on exact ties
-    any of the tied indices).
+    any of the tied indices). Frames are processed in blocks of :data:`SAMPLED_BLOCK_ELEMENTS` candidate
+    distances; the spread test and the rounding margin are per block.
     """
     if 0 in pred.shape or 0 in cloud.shape:
         return nearest_both_ways(pred, cloud, mask)
+    S, L, P1, _ = pred.shape
+    P2 = cloud.shape[-2]
+    per_frame = S * max(P1 * min(k_cloud, P2), P2 * min(k_pred, P1))  # the largest candidate matrix of a frame
+    step = max(1, SAMPLED_BLOCK_ELEMENTS // per_frame)
+    if step >= L:
+        return _sampled_block(pred, cloud, mask, k_cloud, k_pred)
+    m = None if mask is None else mask.expand(L, P2)
+    parts = [_sampled_block(pred[:, i : i + step], cloud[i : i + step], None if m is None else m[i : i + step],
+                            k_cloud, k_pred) for i in range(0, L, step)]
+    return tuple(torch.cat(t, dim=1) for t in zip(*parts, strict=True))  # type: ignore[return-value]
+
+
+SAMPLED_BLOCK_ELEMENTS = 1 << 20  # candidate distances per block of frames of the sampled search (cache-sized)
+
+
+def _sampled_block(
+    pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None, k_cloud: int, k_pred: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`nearest_both_ways_sampled` on one block of frames (its intermediates ``[S, L_block, P, k]`` stay
+    small enough for the cache: allocating and first touching ``[S, L, P, k]`` for all frames costs more than
+    the arithmetic)."""
     with torch.no_grad():
         p, c = pred.detach().contiguous(), cloud.detach().to(pred.dtype)
         S, L, P1, D = p.shape

@@ -131,11 +131,18 @@ def test_point_cloud_target_and_theta_gradient_by_finite_differences():
 @pytest.mark.parametrize("spread", [0.0, 0.003, 0.05, 3.0])
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 @pytest.mark.parametrize("dim", [2, 3])
-def test_sampled_search_equals_brute_force(spread, dtype, dim, monkeypatch):
+@pytest.mark.parametrize("blocked", [False, True])
+def test_sampled_search_equals_brute_force(spread, dtype, dim, blocked, monkeypatch):
     """Candidates around the sample mean + certificate + exhaustive fallback, and the switch to the dense search
-    for wide samples (also forced off, so the fallback runs): the distances at the indices are the brute-force
-    minima."""
+    for wide samples (also forced off, so the fallback runs), in one block or frame by frame: the distances at
+    the indices are the brute-force minima."""
     import ltsgns_pyro.nearest as nearest
+
+    if blocked:
+        monkeypatch.setattr(nearest, "SAMPLED_BLOCK_ELEMENTS", 1)
+        blocks = []
+        block_fn = nearest._sampled_block
+        monkeypatch.setattr(nearest, "_sampled_block", lambda p, *a: blocks.append(p.shape[1]) or block_fn(p, *a))
 
     pred, cloud, mask = scene(int(spread * 100) + dim, dtype, dim, spread=spread, S=5, L=(6,), P1=10, P2=60)
     calls = {"dense": 0, "fallback": 0}
@@ -168,3 +175,5 @@ def test_sampled_search_equals_brute_force(spread, dtype, dim, monkeypatch):
             assert calls["dense"] > 0  # wide samples: the dense search
     if spread >= 0.05:
         assert calls["fallback"] > 0  # the certificate failed somewhere and the exhaustive search ran
+    if blocked:
+        assert set(blocks) == {1}  # one frame per block
