@@ -310,8 +310,10 @@ class LazyTaskSet(TaskSet):
                 return super()._gather_frames(traj_index, sels)
         picks = [np.asarray(sel, dtype=np.intp) for sel in sels]
         frames = np.concatenate([k.reshape(b, -1) for k in picks], axis=1)
-        lo = frames.min(1)
-        count = frames.max(1) + 1 - lo
+        lo, hi = frames.min(1), frames.max(1)
+        if b and (lo.min() < 0 or hi.max() > self._mesh_shape[0] - 1):  # a read outside the rows: other bytes
+            raise IndexError(f"frames {int(lo.min())}..{int(hi.max())} outside [0, {self._mesh_shape[0] - 1}]")
+        count = hi + 1 - lo
         start = np.cumsum(count) - count
         scratch = self._scratch_rows(int(start[-1] + count[-1]) if b else 0)
         row = scratch.shape[1] * scratch.itemsize

@@ -497,6 +497,9 @@ class TaskSet:
         a_t = torch.as_tensor(anchors, dtype=torch.long)
         c_t = torch.as_tensor(ctx)
         tgt = None if target_steps is None else torch.as_tensor(list(target_steps), dtype=torch.long)
+        if tgt is not None and tgt.numel() and (int(tgt.min()) < 0 or int(tgt.max()) > self.num_steps):
+            # checked here, not left to indexing: the lazy row reads would fetch bytes outside the trajectory
+            raise ValueError(f"make_batch: target_steps must lie in [0, {self.num_steps}], got {tgt.tolist()}")
         sels = [anchors] + ([ctx] if self.context == "mesh" else [])
         sels += [] if tgt is None else [[tgt.numpy()] * len(traj_index)]
         # only the frames the batch needs, gathered in float64 and cast like torch.as_tensor(mesh_pos, dtype)

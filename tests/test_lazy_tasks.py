@@ -318,3 +318,19 @@ def test_graph_store_gather_detects_corrupt_and_truncated_positions(data, tmp_pa
     os.truncate(path, int(lazy._mesh_at[3]) + row)
     with pytest.raises(DatasetError, match="short read"):
         lazy.make_batch([3], [0], np.array([[40]]), id_space="train")
+
+
+def test_target_steps_outside_the_trajectory_are_refused_eager_and_lazy(data, tmp_path):
+    """Row reads at byte offsets would read past (or before) a trajectory's positions: frames outside [0, T]
+    are refused in make_batch for both sets, and by the lazy gather itself (before, lazy returned other bytes
+    for T + 30 and another frame than eager for -1)."""
+    eager = TaskSet(TrajectoryFile(data["train"]), num_anchors=10)
+    lazy = LazyTaskSet(data["train"], cache_mb=0.0, num_anchors=10, graph_store=tmp_path / "store")
+    T = eager.num_steps
+    for ts in (eager, lazy):
+        assert ts.make_batch([0, 1], [0, 5], np.array([[3], [9]]), id_space="train", target_steps=[T]).num_tasks == 2
+        for bad in ([T + 1], [T + 30], [-1]):
+            with pytest.raises(ValueError, match="target_steps"):
+                ts.make_batch([0, 1], [0, 5], np.array([[3], [9]]), id_space="train", target_steps=bad)
+    with pytest.raises(IndexError, match="outside"):
+        lazy._gather_frames([0, 1], [[0, 5], [np.array([3]), np.array([T + 30])]])
