@@ -63,6 +63,18 @@ def dying_cell(cfg, cell: Cell, data, run_dir: Path, progress: bool = False) -> 
     return fake_cell(cfg, cell, data, run_dir, progress)
 
 
+def parked_cell(cfg, cell: Cell, data, run_dir: Path, progress: bool = False) -> list[dict]:
+    """:func:`fake_cell`; while ``OUT/park`` exists, cell ``ltsgns_mesh_s0`` first waits (up to 60 s) for it to go."""
+    park = run_dir.parents[1] / "park"
+    if cell.key == "ltsgns_mesh_s0" and park.exists():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "pid").write_text(str(os.getpid()))
+        t0 = time.monotonic()
+        while park.exists() and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
+    return fake_cell(cfg, cell, data, run_dir, progress)
+
+
 def _append_many(path: str, rank: int, n: int, go) -> None:
     go.wait()
     for j in range(n):
@@ -209,4 +221,64 @@ def test_second_grid_run_into_the_same_folder_is_refused(tmp_path):
         run_experiment(cfg, out, log=lambda s: None, summarize=False, run_cell=fake_cell)
     assert not (out / "results.csv").exists()
     got = run_experiment(cfg, out, log=lambda s: None, summarize=False, run_cell=fake_cell)  # lock released
+    assert read_results(got) == _expected(cfg)
+
+
+def _parent(out: str, data: str) -> None:
+    """A parallel grid run (the parent SIGKILLed by the test below)."""
+    cfg = load_experiment(TINY)
+    cfg = replace(cfg, data=replace(cfg.data, dir=data))
+    run_experiment(cfg, out, log=lambda s: None, summarize=False, workers=2, threads=1, run_cell=parked_cell)
+
+
+def _alive(pid: int) -> bool:
+    """``pid`` runs (a zombie not yet reaped by init counts as gone)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+def test_workers_of_a_killed_parent_exit_and_a_restart_runs_their_cell_once(tmp_path):
+    """The parent SIGKILLed while a worker is in a cell frees OUT/experiment.lock, but not the worker: it used to
+    finish its cell next to a restart's run of the same cell (two appends: duplicate rows). Now it exits within
+    a second of the parent's death, and a restart waits for live workers (OUT/experiment.workers.lock)."""
+    cfg = _fake_cfg(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "park").touch()
+    proc = mp.get_context("spawn").Process(target=_parent, args=(str(out), cfg.data.dir))
+    proc.start()
+    pid_file = out / "runs" / "ltsgns_mesh_s0" / "pid"
+    t0 = time.monotonic()
+    while not pid_file.exists() and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    worker = int(pid_file.read_text())
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.join()
+    t0 = time.monotonic()
+    while _alive(worker) and time.monotonic() - t0 < 5:
+        time.sleep(0.05)
+    assert not _alive(worker)
+    (out / "park").unlink()
+    got = run_experiment(cfg, out, log=lambda s: None, summarize=False, workers=2, threads=1, run_cell=fake_cell)
+    assert read_results(got) == _expected(cfg)
+
+
+def test_a_live_worker_of_an_earlier_run_refuses_a_restart(tmp_path, monkeypatch):
+    import fcntl
+
+    from ltsgns_pyro.experiment import runner
+
+    cfg = _fake_cfg(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    monkeypatch.setattr(runner, "ORPHAN_WAIT_S", 0.3)
+    with open(out / runner.WORKERS_LOCK, "a") as held:  # what a still-running worker holds
+        fcntl.flock(held, fcntl.LOCK_SH)
+        with pytest.raises(ValueError, match="still running"):
+            run_experiment(cfg, out, log=lambda s: None, summarize=False, workers=2, run_cell=fake_cell)
+    assert not (out / "results.csv").exists()
+    got = run_experiment(cfg, out, log=lambda s: None, summarize=False, workers=2, threads=1, run_cell=fake_cell)
     assert read_results(got) == _expected(cfg)

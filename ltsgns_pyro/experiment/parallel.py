@@ -24,8 +24,10 @@ reporting, e.g. killed, is named with the cell it held).
 
 from __future__ import annotations
 
+import fcntl
 import multiprocessing as mp
 import os
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -36,7 +38,7 @@ from typing import Any
 
 from ltsgns_pyro.experiment.config import LTSGNS, ExperimentConfig
 from ltsgns_pyro.experiment.methods import Cell, Runner
-from ltsgns_pyro.experiment.runner import DONE, CellFailed, run_cell_into
+from ltsgns_pyro.experiment.runner import DONE, WORKERS_LOCK, CellFailed, run_cell_into
 
 CLAIMS = "claims"
 
@@ -87,13 +89,24 @@ class _Job:
     run_cell: Runner | None
 
 
-def _worker(rank: int, job: _Job, conn: Connection, stop: Any) -> None:
+def _exit_with_parent(parent: int, period_s: float = 0.2) -> None:
+    """Watchdog thread of a worker: end the process once its parent is gone (re-parented: SIGKILL, OOM)."""
+    while os.getppid() == parent:
+        time.sleep(period_s)
+    os._exit(3)  # like a kill: every file a cell writes is replaced atomically, so the restart resumes it
+
+
+def _worker(rank: int, job: _Job, conn: Connection, stop: Any, parent: int) -> None:
     """A worker's loop: take the next free cell, run it, report; stop after a failure anywhere.
 
     Messages go through this worker's own pipe (no lock shared with other workers, so a worker killed while
-    sending cannot block the others), ``stop`` is a lock-free shared byte."""
+    sending cannot block the others), ``stop`` is a lock-free shared byte. For its whole life the worker holds
+    ``OUT/experiment.workers.lock`` shared and exits when its parent dies (a restart waits for that)."""
     import torch
 
+    alive = open(job.out / WORKERS_LOCK, "a")  # noqa: SIM115 (held, with its lock, until the process exits)
+    fcntl.flock(alive, fcntl.LOCK_SH)
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     torch.set_num_threads(job.threads)
     for i, cell in job.todo:
         if stop.value:
@@ -142,7 +155,7 @@ def run_parallel(cfg: ExperimentConfig, out: Path, data: Path, cells: list[Cell]
     try:
         for r in range(n):
             recv, send = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=_worker, args=(r, job, send, stop), name=f"ltsgns-experiment-w{r}")
+            p = ctx.Process(target=_worker, args=(r, job, send, stop, os.getpid()), name=f"ltsgns-experiment-w{r}")
             p.start()
             send.close()  # the worker holds the write end: its exit (or death) ends the pipe
             procs.append(p)

@@ -31,6 +31,11 @@ from ltsgns_pyro.experiment.results import append_results, keep_runs, sort_runs,
 DONE = "done.json"
 FROZEN = "experiment.json"
 LOCK = "experiment.lock"
+#: held shared (``fcntl.flock``) by every parallel worker for its whole life, so that a worker left running by a
+#: killed parent (it finishes its cell: rows, ``done.json``) keeps a restart from running its cell a second time
+WORKERS_LOCK = "experiment.workers.lock"
+#: how long a restart waits for such workers to exit (they notice the parent's death within a second)
+ORPHAN_WAIT_S = 10.0
 
 
 class CellFailed(RuntimeError):
@@ -109,9 +114,30 @@ def _exclusive(out: Path) -> Iterator[None]:
         except BlockingIOError:
             raise ValueError(f"another `ltsgns experiment` is running into {out} (it holds {out / LOCK})") from None
         try:
+            _wait_for_orphan_workers(out)
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _wait_for_orphan_workers(out: Path) -> None:
+    """Wait (up to :data:`ORPHAN_WAIT_S`) until no worker of an earlier parallel call into ``OUT`` is alive (none
+    holds :data:`WORKERS_LOCK`); refuse to start otherwise. The experiment lock dies with a killed parent, its
+    workers do not: one still in its cell would append that cell's rows next to the restart's."""
+    with open(out / WORKERS_LOCK, "a") as f:
+        deadline = time.monotonic() + ORPHAN_WAIT_S
+        while True:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise ValueError(
+                        f"workers of an earlier `ltsgns experiment --workers` into {out} are still running (they "
+                        f"hold {out / WORKERS_LOCK}); wait for them to finish or stop them"
+                    ) from None
+                time.sleep(0.05)
+        fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def run_experiment(
