@@ -154,8 +154,8 @@ class LazyTaskSet(TaskSet):
         # where they lie in the file as one run of rows (-1: unknown or not so), index of the prescribed mask
         self._mesh_shape = first.mesh_pos.shape
         self._mesh_at = np.full(len(self), -1, np.int64)
-        self._mask_of = np.full(len(self), -1, np.int16)
-        self._masks: list[np.ndarray] = []  # the distinct masks (by identity: one per shared topology)
+        self._mask_of = np.full(len(self), -1, np.int32)
+        self._masks: dict[bytes, int] = {}  # the distinct masks, by value (N bytes each), -> row of _mask_table
         self._mask_table = np.zeros((0, first.mesh_pos.shape[1]), bool)
         self._center_row = np.tile(self.file.normalization.center, first.mesh_pos.shape[1])  # [N * D]
         self._scratch: np.ndarray | None = None
@@ -254,20 +254,19 @@ class LazyTaskSet(TaskSet):
     def _index_positions(self, traj: int, tr: Trajectory, mesh: RawLayout) -> None:
         """Enter trajectory ``traj`` in the batch gather's tables: the file offset of its mesh positions if
         they are float64 rows of the set's shape in one run (chunks in row order, back to back) and the index
-        of its prescribed mask among the topologies' (an own mask beyond :data:`MAX_TOPOLOGIES`: not entered)."""
+        of its prescribed mask in the table of distinct masks (by value: not bounded by :data:`MAX_TOPOLOGIES`,
+        whose topologies are shared by identity; the tissue's grip column alone gives 19 masks)."""
         base, row = mesh.pieces[0][0], int(np.prod(mesh.shape[1:])) * mesh.dtype.itemsize
         if mesh.shape != self._mesh_shape or mesh.dtype != np.float64:
             return
         if any(offset != base + first * row for offset, _, first, _ in mesh.pieces):
             return
         mask = tr.prescribed_mask
-        k = next((k for k, m in enumerate(self._masks) if m is mask), None)
+        key = np.ascontiguousarray(mask, dtype=bool).tobytes()
+        k = self._masks.get(key)
         if k is None:
-            if len(self._masks) >= MAX_TOPOLOGIES:
-                return
-            self._masks.append(mask)
-            self._mask_table = np.stack(self._masks)
-            k = len(self._masks) - 1
+            k = self._masks[key] = len(self._masks)
+            self._mask_table = np.concatenate([self._mask_table, np.asarray(mask, dtype=bool)[None]])
         self._mesh_at[traj], self._mask_of[traj] = base, k
 
     def _trajectory(self, traj: int) -> Trajectory:

@@ -334,3 +334,28 @@ def test_target_steps_outside_the_trajectory_are_refused_eager_and_lazy(data, tm
                 ts.make_batch([0, 1], [0, 5], np.array([[3], [9]]), id_space="train", target_steps=bad)
     with pytest.raises(IndexError, match="outside"):
         lazy._gather_frames([0, 1], [[0, 5], [np.array([3]), np.array([T + 30])]])
+
+
+def test_row_gather_serves_trajectories_with_more_distinct_masks_than_topologies(data, tmp_path, monkeypatch):
+    """The mask table is by value, not bounded by MAX_TOPOLOGIES (the tissue's grip column gives up to 19
+    masks; before, trajectories beyond the 8th distinct mask were never entered and every batch holding one
+    fell back to whole-trajectory reads). Here: 4 distinct masks against a topology table of 1."""
+    import ltsgns_pyro.lazy_tasks as lazy_tasks
+
+    path = tmp_path / "masks.h5"
+    path.write_bytes(data["train"].read_bytes())
+    with h5py.File(path, "r+") as f:
+        for j in range(4):
+            m = f[f"traj_{j:05d}/prescribed"][()]
+            m[j] = not m[j]
+            f[f"traj_{j:05d}/prescribed"][...] = m
+    monkeypatch.setattr(lazy_tasks, "MAX_TOPOLOGIES", 1)
+    eager = TaskSet(TrajectoryFile(path), num_anchors=10)
+    lazy = LazyTaskSet(path, cache_mb=0.0, num_anchors=10, graph_store=tmp_path / "store")
+    for a, b in zip(eager.train_batches(0, seed=6), lazy.train_batches(0, seed=6), strict=True):
+        assert_same(a, b)
+    assert lazy._mask_of.tolist() == [0, 1, 2, 3] and (lazy._mesh_at >= 0).all()
+    want = list(eager.train_batches(1, seed=6))
+    monkeypatch.setattr(TaskSet, "_gather_frames", lambda *a: pytest.fail("generic gather where row reads suffice"))
+    for a, b in zip(want, lazy.train_batches(1, seed=6), strict=True):
+        assert_same(a, b)
