@@ -166,7 +166,10 @@ def _sampled_block(
         real = None if mask is None else mask.to(torch.bool).expand(L, P2)
         ref = p.mean(0)  # [L, P1, D]
         c_abs = c.abs() if real is None else torch.where(real.unsqueeze(-1), c.abs(), 0)
-        scale = torch.maximum(p.abs().amax(), c_abs.amax())
+        # the rounding margin from the finite values (a NaN/Inf sample must not void every certificate), and every
+        # test below written to fail on NaN (then searched exhaustively): one non-finite sample moves the mean,
+        # and with it the candidates and certificates of all samples of its frame
+        scale = torch.maximum(torch.where(torch.isfinite(p), p.abs(), 0).amax(), c_abs.amax())
         tol = 64 * torch.finfo(p.dtype).eps * (1 + scale)
         pp, cp, rp = _planes(p), _planes(c), _planes(ref)  # [D, S, L, P1], [D, L, P2], [D, L, P1]
         d_ref = _sq_planes(list(rp.unsqueeze(-1)), list(cp.unsqueeze(-2)))  # [L, P1, P2]
@@ -179,7 +182,7 @@ def _sampled_block(
         cand, valid = top.indices[..., :k], torch.isfinite(top.values[..., :k])  # [L, P1, k]
         rho = top.values[..., k].sqrt() if P2 > k else torch.full((L, P1), torch.inf, dtype=p.dtype, device=p.device)
         slack = rho - top.values[..., 0].sqrt()  # how much farther the first non-candidate is than the nearest
-        if (2 * delta > slack).to(p.dtype).mean() > SPREAD_FRACTION:  # samples too spread: many would fail
+        if (~(2 * delta <= slack)).to(p.dtype).mean() > SPREAD_FRACTION:  # samples too spread: many would fail
             return nearest_both_ways(pred, cloud, mask)
         cc = torch.gather(cp.unsqueeze(2).expand(D, L, P1, P2), 3, cand.unsqueeze(0).expand(D, -1, -1, -1))
         d2 = _sq_planes(list(pp.unsqueeze(-1)), list(cc.unsqueeze(1)))  # [S, L, P1, k]
@@ -187,7 +190,7 @@ def _sampled_block(
         best, arg = d2.min(-1)
         idx_pc = torch.gather(cand.expand(S, L, P1, k), -1, arg.unsqueeze(-1)).squeeze(-1)
         has = torch.ones(L, dtype=torch.bool, device=p.device) if real is None else real.any(-1)
-        bad = (best.sqrt() > rho - delta - tol) & has[:, None]
+        bad = (~(best.sqrt() <= rho - delta - tol) | ~torch.isfinite(best)) & has[:, None]
         if bad.any():
             s_i, l_i, j_i = bad.nonzero(as_tuple=True)
             idx_pc[s_i, l_i, j_i] = _exhaustive(p[s_i, l_i, j_i], c, l_i, real)[1]
@@ -203,7 +206,7 @@ def _sampled_block(
         d2_cp, arg = d2.min(-1)
         idx_cp = torch.gather(cand.expand(S, L, P2, k), -1, arg.unsqueeze(-1)).squeeze(-1)
         spread = delta.amax(-1, keepdim=True)  # [S, L, 1]: the largest deviation of any predicted point
-        bad = d2_cp.sqrt() > rho - spread - tol
+        bad = ~(d2_cp.sqrt() <= rho - spread - tol)
         if real is not None:
             bad &= real
         if bad.any():

@@ -177,3 +177,22 @@ def test_sampled_search_equals_brute_force(spread, dtype, dim, blocked, monkeypa
         assert calls["fallback"] > 0  # the certificate failed somewhere and the exhaustive search ran
     if blocked:
         assert set(blocks) == {1}  # one frame per block
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e200])
+@pytest.mark.parametrize("masked", [False, True])
+def test_a_non_finite_sample_leaves_the_other_samples_chamfer_unchanged(bad, masked):
+    """The sampled search centres its candidates on the sample mean: one NaN/Inf (or overflowing) point of one
+    sample made the mean, the margin and the certificates of its frame NaN/Inf, and the other samples got wrong
+    nearest points (3 % off in Chamfer here) -- while SEMTRUX counts them as valid samples."""
+    g = torch.Generator().manual_seed(0)
+    cloud = torch.randn(3, 50, 2, generator=g, dtype=torch.float64)
+    mask = (torch.rand(3, 50, generator=g) > 0.2) if masked else None
+    pred = torch.randn(3, 40, 2, generator=g, dtype=torch.float64) + 0.01 * torch.randn(
+        6, 3, 40, 2, generator=g, dtype=torch.float64)
+    pred[2, 1, 5] = bad
+    good = [0, 1, 3, 4, 5]
+    together = chamfer_distance(pred, cloud, mask)[good]
+    alone = chamfer_distance(pred[good], cloud, mask)
+    assert torch.isfinite(alone).all()
+    torch.testing.assert_close(together, alone, rtol=1e-13, atol=0)
