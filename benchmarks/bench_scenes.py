@@ -1,12 +1,14 @@
 """Benchmark the ground-truth scene generators (SPEC §1, issue 2).
 
 Times one trajectory per seed for each task, a tissue trajectory with the current linear solver (matrix-free
-P2 stiffness products, refactorisation by the drift rule with the reused SuperLU ordering) against the previous
-one (step matrix assembled every sub-step, refactorisation only when a solve needs more than ``REFACTOR_ITER``
-iterations, ordering recomputed) in the same process, alternating, with the accuracy check (max position
-difference relative to the largest displacement), and a plate scene with vs without its contact effect (the
-same scene minus ``disk_contact``, same sub-steps). Both tissue solvers share the element kernels of this
-version (the batched polar decomposition, grouped ``K₀``), so the ratio is the linear solver's share only.
+P2 stiffness products, refactorisation by the drift rule with the reused nested-dissection ordering, CG started
+from the Galerkin guess in the span of the last sub-steps' solutions) against the previous one (step matrix
+assembled every sub-step, refactorisation only when a solve needs more than ``REFACTOR_ITER`` iterations,
+SuperLU's ordering recomputed, the extrapolated initial guess) in the same process, alternating, with the
+accuracy check (max position difference relative to the largest displacement), and a plate scene with vs
+without its contact effect (the same scene minus ``disk_contact``, same sub-steps). Both tissue solvers share
+the element kernels of this version (the batched polar decomposition, grouped ``K₀``), so the ratio is the
+linear solver's share only.
 
 The tissue's cost depends on ν (seed 1, ν = 0, needs about half the CG iterations of ν = −0.9 or 0.49), so
 the tissue seeds cover the three discrete ν: the data-set estimate uses their mean.
@@ -73,6 +75,7 @@ def time_tissue_solver(seed: int) -> dict[str, tuple[float, float, int, int, np.
         sim.matrix_free = sim.solver.reuse_ordering = new
         if not new:
             sim.solver.factor_cost = None
+            sim.galerkin_basis = 0
         sim.settle(SETTLE_ITERATIONS)
         pos = sim.run(TISSUE_STEPS).positions
         out[label] = (time.perf_counter() - t0, time.process_time() - c0, sim.solver.cg_iterations,

@@ -10,11 +10,13 @@ from scipy.sparse.linalg import spsolve
 
 from ltsgns_pyro.scenes import Simulator
 from ltsgns_pyro.scenes.elasticity import _polar_3d
+from ltsgns_pyro.scenes.elements import shared_element_model
 from ltsgns_pyro.scenes.mesh import tet_slab_p2
 from ltsgns_pyro.scenes.operator import LazyMatrix, RotatedStiffness
+from ltsgns_pyro.scenes.ordering import dof_order, nested_dissection, node_graph
 from ltsgns_pyro.scenes.quadratic import EDGES, CorotationalP2
 from ltsgns_pyro.scenes.scene import EffectSpec, Scene
-from ltsgns_pyro.scenes.solver import StepSolver, SymbolicReuse, factorize
+from ltsgns_pyro.scenes.solver import StepSolver, SymbolicReuse, factorize, galerkin_guess
 from ltsgns_pyro.scenes.system import Pattern
 
 
@@ -215,3 +217,87 @@ def test_contact_scenes_keep_the_assembled_matrix():
     sim = Simulator(poke)
     sim.matrix_free = True
     assert not sim.matrix_free and Simulator(scene).matrix_free
+
+
+def test_nested_dissection_fills_less_and_solves():
+    """The node order is a permutation that fills less than SuperLU's minimum degree on a thin P2 slab (1.54 M
+    against 1.73 M entries); the solver given node coordinates factorises in that order, solves to ``rtol``."""
+    nodes, tets = tet_slab_p2(8, 8, 2, 0.1, 0.1, 0.005)  # a thin flap like the tissue (4326 free DOFs)
+    model = CorotationalP2.build(nodes, tets, 2.0, 0.3)
+    pat = Pattern(model.cells, nodes.shape[0], 3)
+    data = pat.assemble(model.stiffness_blocks(random_rotations(model.cells.shape[0], 14)))
+    data[pat.dof_diag] += 1e-3
+    a = pat.matrix(data).tocsc()[9:][:, 9:].tocsc()  # three nodes held
+    coords = nodes[3:]
+    edges = node_graph(a, 3)
+    order = nested_dissection(coords, edges, leaf=8)
+    assert np.array_equal(np.sort(order), np.arange(coords.shape[0]))
+    lu = factorize(a)
+    q = dof_order(order, 3)
+    nd = factorize(a[q][:, q].tocsc(), "NATURAL")
+    assert nd.L.nnz + nd.U.nnz < lu.L.nnz + lu.U.nnz
+    solver = StepSolver(rtol=1e-10, direct_max_dofs=0)
+    solver.node_coords = coords
+    b = np.random.default_rng(10).normal(size=a.shape[0])
+    y = solver.solve(a, b, key=1.0)
+    np.testing.assert_array_equal(solver._symbolic.q, q)
+    ref = spsolve(a, b)
+    np.testing.assert_allclose(y, ref, atol=1e-8 * np.abs(ref).max())
+
+
+def test_free_matvec_equals_full_product_on_the_free_dofs():
+    """``RotatedStiffness.free_matvec`` is ``(K p)_f`` with the prescribed DOFs of ``p`` zero."""
+    nodes, model = slab_model()
+    n = nodes.shape[0]
+    pat = Pattern(model.cells, n, 3)
+    op = RotatedStiffness(model, n, lambda R: pat.assemble(model.stiffness_blocks(R)))
+    op.update(random_rotations(model.cells.shape[0], 11))
+    free = np.arange(12, 3 * n - 6)
+    pf = np.random.default_rng(12).normal(size=free.size)
+    p = np.zeros(3 * n)
+    p[free] = pf
+    ref = op.matvec(p)[free]
+    np.testing.assert_allclose(op.free_matvec(free)(pf), ref, atol=1e-12 * np.abs(ref).max())
+
+
+def test_galerkin_guess_is_the_best_approximation_in_the_span():
+    """Exact when the solution lies in the span; otherwise no other combination of the basis (here: the
+    basis vectors and their extrapolation ``2 v₁ − v₂``) has a smaller error in the ``A``-norm."""
+    a, _ = spd_system(5)
+    rng = np.random.default_rng(13)
+    x = rng.normal(size=a.shape[0])
+    basis = np.stack([x + 0.1 * rng.normal(size=x.size), 0.5 * x, rng.normal(size=x.size)], axis=1)
+    np.testing.assert_allclose(galerkin_guess(a, a @ x, basis), x, atol=1e-9 * np.abs(x).max())
+    basis = np.stack([x + 0.1 * rng.normal(size=x.size), x + 0.2 * rng.normal(size=x.size)], axis=1)
+    g = galerkin_guess(a, a @ x, basis)
+
+    def err(y):
+        return (y - x) @ (a @ (y - x))
+
+    assert err(g) < min(err(basis[:, 0]), err(basis[:, 1]), err(2 * basis[:, 0] - basis[:, 1]))
+
+
+def test_shared_models_and_patterns_are_cached_per_mesh_and_material():
+    """One model per (mesh, material) and one pattern per mesh; another material or mesh builds a new one."""
+    nodes, tets = tet_slab_p2(2, 2, 1, 1.0, 1.0, 0.2)
+    m1 = shared_element_model(nodes, tets, 2.0, 0.3)
+    assert shared_element_model(nodes.copy(), tets.copy(), 2.0, 0.3) is m1
+    assert shared_element_model(nodes, tets, 2.0, 0.31) is not m1
+    assert shared_element_model(nodes * 1.5, tets, 2.0, 0.3) is not m1
+    p1 = Pattern.shared(m1.cells, nodes.shape[0], 3)
+    assert Pattern.shared(m1.cells.copy(), nodes.shape[0], 3) is p1
+    assert Pattern.shared(m1.cells, nodes.shape[0] + 1, 3) is not p1
+
+
+def test_free_matvec_of_a_block_equals_column_products():
+    """A block ``[n_free, m]`` gives the products of its columns."""
+    nodes, model = slab_model()
+    n = nodes.shape[0]
+    pat = Pattern(model.cells, n, 3)
+    op = RotatedStiffness(model, n, lambda R: pat.assemble(model.stiffness_blocks(R)))
+    op.update(random_rotations(model.cells.shape[0], 15))
+    free = np.arange(12, 3 * n)
+    block = np.random.default_rng(16).normal(size=(free.size, 5))
+    prod = op.free_matvec(free)
+    ref = np.stack([prod(block[:, j]) for j in range(5)], axis=1)
+    np.testing.assert_allclose(prod(block), ref, atol=1e-12 * np.abs(ref).max())

@@ -43,9 +43,11 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 2  # 2: /traj_*/prescribed (prescribed-node mask)
 READABLE_SCHEMAS = (1, 2)
-GENERATOR_VERSION = "4"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue;
+GENERATOR_VERSION = "5"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue;
 # 4: fast tissue solver (matrix-free CG, drift-rule refactorisation, batched polar): same physics, positions
-# differ from version 3 within the solver tolerance (rounding-level bytes change)
+# differ from version 3 within the solver tolerance (rounding-level bytes change); 5: tissue solver with the
+# nested-dissection ordering and the Galerkin initial guess: positions within ~2e-8 of version 4's (relative to
+# the largest displacement)
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 

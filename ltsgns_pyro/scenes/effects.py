@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .elasticity import _polar_3d
-from .elements import element_model
+from .elements import shared_element_model
 from .operator import RotatedStiffness
 
 if TYPE_CHECKING:
@@ -80,7 +80,7 @@ class Elasticity(Effect):
 
     def __init__(self, scene: Scene, ctx: SystemContext) -> None:
         super().__init__(scene, ctx)
-        self.model = element_model(scene.nodes, scene.cells, scene.youngs_modulus, scene.poisson_ratio)
+        self.model = shared_element_model(scene.nodes, scene.cells, scene.youngs_modulus, scene.poisson_ratio)
         ctx.has_elasticity = True
         cells = self.model.cells
         ne, a = cells.shape
@@ -126,7 +126,7 @@ class LumpedMass(Effect):
 
     def __init__(self, scene: Scene, ctx: SystemContext) -> None:
         super().__init__(scene, ctx)
-        ref = element_model(scene.nodes, scene.cells, 1.0, 0.0)
+        ref = shared_element_model(scene.nodes, scene.cells, 1.0, 0.0)
         if not (np.isfinite(scene.density) and scene.density > 0):
             raise ValueError(f"LumpedMass: density must be positive and finite, got {scene.density}")
         share = scene.density * ref.volume[:, None] * ref.lumped_mass_shares()

@@ -25,7 +25,7 @@ from math import comb
 import numpy as np
 
 from .effects import Effect, overrides
-from .elements import element_model
+from .elements import shared_element_model
 from .mesh import min_edge_length
 from .operator import LazyMatrix
 from .registry import effect_class
@@ -38,6 +38,10 @@ MAX_CONTACT_ITERATIONS = 30
 # (100 frames, 206 solves): CG iterations 1562 with the preconditioner's guess, 1013 / 714 / 515 / 470
 # with degree 1 / 2 / 3 / 4; the solution is the same to the CG tolerance (max diff ~1e-12 of the motion).
 WARM_START_ORDER = 4
+# Basis size of the Galerkin initial guess (solver.galerkin_guess): the best approximation of this sub-step's Δv
+# in the span of the last GALERKIN_BASIS sub-steps' Δv (8 products per solve; measured on tissue seeds 2 / 4:
+# 449 / 503 CG iterations and 12 / 14 factorisations against 733 / 685 and 17 / 21 with the extrapolation).
+GALERKIN_BASIS = 8
 
 
 @dataclass
@@ -59,8 +63,8 @@ class Simulator:
             raise ValueError(f"{scene.where()}: nodes must be [N, 2] or [N, 3], got {nodes.shape}")
         self.scene = scene
         self.dim, self.num_nodes = nodes.shape[1], nodes.shape[0]
-        self.geometry = element_model(nodes, scene.cells, 1.0, 0.0)  # validates mesh, for J checks
-        pattern = Pattern(self.geometry.cells, self.num_nodes, self.dim)
+        self.geometry = shared_element_model(nodes, scene.cells, 1.0, 0.0)  # validates mesh, for J checks
+        pattern = Pattern.shared(self.geometry.cells, self.num_nodes, self.dim)
         self.ctx = SystemContext(self.dim, self.num_nodes, pattern, min_edge_length(nodes, self.geometry.cells))
         built: list[Effect] = []
         for spec in scene.effects:
@@ -97,9 +101,11 @@ class Simulator:
         auto = int(np.floor(travel / (0.25 * self.ctx.min_edge))) + 1
         self.substeps = int(scene.substeps) if scene.substeps is not None else max(auto, int(scene.min_substeps))
         self.solver = StepSolver()
+        self.solver.node_coords = nodes[self.free[:: self.dim] // self.dim]  # nested-dissection ordering
         self.matrix_free = True
         self.warm_start = True  # CG initial guess extrapolated from earlier sub-steps' Δv (see _guess)
         self.warm_start_order = WARM_START_ORDER
+        self.galerkin_basis = GALERKIN_BASIS  # 0: the extrapolated guess only (see _basis)
         self._history: list[np.ndarray] = []  # Δv on the free DOFs of the latest sub-steps of length _history_h
         self._history_h: float | None = None
         self.contact_iterations = 0
@@ -129,7 +135,7 @@ class Simulator:
             dv[dofs] = (e.target(t1).ravel() - x[dofs]) / h - v[dofs]
         guess = self._guess(h)
         if not self._iterative:
-            dv[self.free] = self._solve(A, rhs, dv, h, reuse=True, x0=guess)
+            dv[self.free] = self._solve(A, rhs, dv, h, reuse=True, x0=guess, basis=self._basis(h))
         else:
             for e in self._iterative:
                 e.begin_step(x, v, h, t1)
@@ -162,10 +168,18 @@ class Simulator:
         coef = [(-1) ** (j + 1) * comb(k, j) for j in range(1, k + 1)]
         return sum(c * hist[-j] for j, c in enumerate(coef, start=1))
 
+    def _basis(self, h: float) -> np.ndarray | None:
+        """``[n_free, m]``: the last ``m ≤ galerkin_basis`` sub-steps' ``Δv_f`` (same step length), for CG's
+        Galerkin initial guess (``solver.galerkin_guess``); ``None`` when disabled or fewer than 2 are known."""
+        if not (self.warm_start and self.galerkin_basis) or self._history_h != h or len(self._history) < 2:
+            return None
+        return np.stack(self._history[-self.galerkin_basis:], axis=1)
+
     def _remember(self, h: float, dv_free: np.ndarray) -> None:
         if self._history_h != h:
             self._history, self._history_h = [], h
-        self._history = [*self._history[-self.warm_start_order:], dv_free.copy()]
+        keep = max(self.warm_start_order + 1, self.galerkin_basis) - 1
+        self._history = [*self._history[-keep:], dv_free.copy()]
 
     @property
     def matrix_free(self) -> bool:
@@ -179,7 +193,7 @@ class Simulator:
         self.ctx.matrix_free = bool(value) and not self._iterative
 
     def _solve(self, A: np.ndarray, rhs: np.ndarray, dv: np.ndarray, h: float, reuse: bool,
-               x0: np.ndarray | None = None) -> np.ndarray:
+               x0: np.ndarray | None = None, basis: np.ndarray | None = None) -> np.ndarray:
         """``Δv`` on the free DOFs: ``A_ff Δv_f = rhs_f − A_fk Δv_k`` (step matrix ``A + k_coef K`` when the
         stiffness is matrix-free)."""
         rot = None
@@ -190,28 +204,29 @@ class Simulator:
             diag = A[self.ctx.pattern.dof_diag]
             # the rest of A is diagonal (mass, damping)? (bit patterns: a −0.0 counts as an entry, conservatively)
             if np.count_nonzero(A.view(np.int64)) == np.count_nonzero(diag.view(np.int64)):
-                return self.solver.solve(*self._free_operator(A, diag, rhs, dv), key=h, reuse=reuse, rot=rot, x0=x0)
+                return self.solver.solve(*self._free_operator(A, diag, rhs, dv), key=h, reuse=reuse, rot=rot, x0=x0,
+                                         basis=basis)
             A = A + self.ctx.k_coef * kop.data()  # other couplings in A: assemble the whole step matrix
         b = rhs[self.free]
         if self.kdofs.size:
             self._fk.data = A[self._fk_idx]
             b = b - self._fk @ dv[self.kdofs]
         self._ff.data = A[self._ff_idx]
-        return self.solver.solve(self._ff, b, key=h, reuse=reuse, rot=rot, x0=x0)
+        return self.solver.solve(self._ff, b, key=h, reuse=reuse, rot=rot, x0=x0, basis=basis)
 
     def _free_operator(self, A: np.ndarray, diag: np.ndarray, rhs: np.ndarray,
                        dv: np.ndarray) -> tuple[LazyMatrix, np.ndarray]:
-        """``(A_ff, b)`` for the step matrix ``diag(d) + c K`` with ``K`` matrix-free: products embed the free
-        DOFs into a full vector (prescribed DOFs zero); the CSC block is assembled only on demand."""
+        """``(A_ff, b)`` for the step matrix ``diag(d) + c K`` with ``K`` matrix-free: products act on the free DOFs
+        (prescribed DOFs zero, ``RotatedStiffness.free_matvec``); the CSC block is assembled only on demand."""
         kop, c, free, n = self.ctx.k_operator, self.ctx.k_coef, self.free, self.ctx.pattern.ndof
 
         def full(p: np.ndarray) -> np.ndarray:
             return diag * p + c * kop.matvec(p)
 
-        def matvec(pf: np.ndarray) -> np.ndarray:
-            p = np.zeros(n)
-            p[free] = pf
-            return full(p)[free]
+        kff, diag_f = kop.free_matvec(free), diag[free]
+
+        def matvec(pf: np.ndarray) -> np.ndarray:  # pf [n_free] or a block [n_free, m]
+            return (diag_f if pf.ndim == 1 else diag_f[:, None]) * pf + c * kff(pf)
 
         def assemble():
             self._ff.data = (A + c * kop.data())[self._ff_idx]

@@ -22,6 +22,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from .operator import LazyMatrix, assembled
+from .ordering import dof_order, nested_dissection, node_graph
 
 DIRECT_MAX_DOFS = 1500
 DENSE_MAX_DOFS = 400  # below this a dense Cholesky is faster than SuperLU (the plate: 144 free DOFs)
@@ -54,8 +55,12 @@ class SymbolicReuse:
     measured 0.20 vs 0.44 s, within the load noise). Solves permute in and out.
     """
 
-    def __init__(self, a: sp.csc_matrix, lu) -> None:
-        self.q = np.argsort(lu.perm_c)
+    def __init__(self, a: sp.csc_matrix, lu=None, order: np.ndarray | None = None) -> None:
+        """From the SuperLU factorisation ``lu`` of ``a`` (its ordering ``perm_c``), or from an elimination
+        ``order`` of the DOFs (e.g. :func:`~ltsgns_pyro.scenes.ordering.nested_dissection`)."""
+        if (lu is None) == (order is None):
+            raise ValueError("SymbolicReuse: give exactly one of lu and order")
+        self.q = np.argsort(lu.perm_c) if order is None else np.asarray(order, dtype=np.int64)
         self.indptr, self.indices = a.indptr.copy(), a.indices.copy()
         tmpl = sp.csc_matrix((np.arange(1, a.nnz + 1, dtype=np.float64), a.indices, a.indptr), shape=a.shape)
         tmpl = tmpl[self.q][:, self.q].tocsc()
@@ -71,6 +76,26 @@ class SymbolicReuse:
         t = self.template
         b = sp.csc_matrix((a.data[self.idx].astype(dtype), t.indices, t.indptr), shape=t.shape)
         return factorize(b, "NATURAL"), self.q
+
+
+def galerkin_guess(a, b: np.ndarray, basis: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray | None:
+    """The Galerkin approximation of ``a x = b`` in the span of ``basis [n, m]`` (``a`` SPD): the ``x`` of that
+    span with the smallest error in the ``a``-norm, ``Q (Qᵀ a Q)⁻¹ Qᵀ b`` with ``Q`` an orthonormal basis.
+
+    Costs ``m`` products with ``a``. With the last 8 sub-steps' ``Δv`` as the basis it starts CG far closer than
+    the polynomial extrapolation of ``integrator.WARM_START_ORDER`` (which lies in that span): tissue seeds
+    2 / 4 need 449 / 503 CG iterations and 12 / 14 factorisations instead of 733 / 685 and 17 / 21.
+    ``fallback`` is returned if the small system is singular or the result is not finite.
+    """
+    q, _ = np.linalg.qr(basis)
+    aq = a @ q  # one block product (operator.RotatedStiffness.free_matvec takes [n, m])
+    g = q.T @ aq
+    try:
+        y = np.linalg.solve(0.5 * (g + g.T), q.T @ b)
+    except np.linalg.LinAlgError:
+        return fallback
+    x = q @ y
+    return x if np.isfinite(x).all() else fallback
 
 
 class StepSolver:
@@ -93,6 +118,9 @@ class StepSolver:
         self._perm: np.ndarray | None = None  # the cached factorisation is of A[perm][:, perm] (SymbolicReuse)
         self._symbolic: SymbolicReuse | None = None
         self.reuse_ordering = True  # False: SuperLU recomputes the ordering at every factorisation
+        # reference coordinates [n / d, d] of the unknowns' nodes (d DOFs per node): nested-dissection ordering
+        # (ordering.py) instead of SuperLU's minimum degree; used only with reuse_ordering
+        self.node_coords: np.ndarray | None = None
         self._key: float | None = None
         self._rot: np.ndarray | None = None
         self.factorizations = 0
@@ -102,6 +130,11 @@ class StepSolver:
         """Cache a single-precision factorisation of ``a`` as the preconditioner (1.5× faster than float64;
         CG in float64 still converges to ``rtol``)."""
         m = assembled(a)
+        if self.reuse_ordering and self._symbolic is None and self.node_coords is not None:
+            block = m.shape[0] // self.node_coords.shape[0]
+            if block * self.node_coords.shape[0] == m.shape[0]:
+                order = nested_dissection(self.node_coords, node_graph(m, block))
+                self._symbolic = SymbolicReuse(m, order=dof_order(order, block))
         if self.reuse_ordering and self._symbolic is not None and self._symbolic.matches(m):
             lu32, self._perm = self._symbolic.factorize(m)
         else:
@@ -113,7 +146,8 @@ class StepSolver:
         return self._lu
 
     def solve(self, a: sp.csc_matrix | LazyMatrix, b: np.ndarray, key: float, reuse: bool = True,
-              rot: np.ndarray | None = None, x0: np.ndarray | None = None) -> np.ndarray:
+              rot: np.ndarray | None = None, x0: np.ndarray | None = None,
+              basis: np.ndarray | None = None) -> np.ndarray:
         """Solution of ``a x = b``; ``key`` (the step length) invalidates the cached factorisation.
 
         ``a`` is a sparse matrix or a :class:`~ltsgns_pyro.scenes.operator.LazyMatrix` (matrix-free
@@ -121,7 +155,8 @@ class StepSolver:
 
         ``rot [n, d, d]``: optional per-node rotations of the (whole-node) unknowns, for the corotated
         preconditioner. ``x0``: optional initial guess for CG (e.g. extrapolated from earlier sub-steps);
-        the stopping test ``‖b − a x‖ ≤ rtol ‖b‖`` does not depend on it.
+        the stopping test ``‖b − a x‖ ≤ rtol ‖b‖`` does not depend on it. ``basis [n, m]``: earlier
+        solutions; CG then starts from the best approximation in their span (:func:`galerkin_guess`) instead.
         """
         if a.shape[0] <= DENSE_MAX_DOFS:
             return sla.cho_solve(sla.cho_factor(assembled(a).toarray(), check_finite=False), b, check_finite=False)
@@ -130,6 +165,8 @@ class StepSolver:
         if self._lu is None or self._key != key or self._stale:
             self._factor(a, key, rot)
         start = self.cg_iterations
+        if basis is not None and basis.shape[1] >= 2:
+            x0 = galerkin_guess(a, b, basis, x0)
         x, ok = self._pcg(a, b, rot, x0)
         if not ok:  # stale preconditioner: refactorise and iterate again; float64 direct solve as last resort
             self._factor(a, key, rot)

@@ -8,10 +8,13 @@ has no import circle.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+
+_patterns: OrderedDict[tuple, Pattern] = OrderedDict()
 
 
 class Pattern:
@@ -33,6 +36,21 @@ class Pattern:
         self.indices = (uniq % ndof).astype(np.int32)
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=ndof))]).astype(np.int32)
         self.elem_dofs = dofs.ravel()
+
+    @classmethod
+    def shared(cls, cells: np.ndarray, num_nodes: int, dim: int) -> Pattern:
+        """The pattern of ``cells``, cached for the last few meshes (0.1 s CPU to build for the tissue, whose
+        trajectories all share one mesh). Shared between simulators: must not be modified."""
+        cells = np.ascontiguousarray(cells)
+        key = (cells.shape, str(cells.dtype), cells.tobytes(), int(num_nodes), int(dim))
+        pat = _patterns.get(key)
+        if pat is None:
+            pat = _patterns[key] = cls(cells, num_nodes, dim)
+            while len(_patterns) > 4:
+                _patterns.popitem(last=False)
+        else:
+            _patterns.move_to_end(key)
+        return pat
 
     def block_indices(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Data indices ``[n, d, d]`` of the node-pair blocks ``(a_k, b_k)`` (each pair must share an element)."""
