@@ -33,7 +33,8 @@ class RotatedStiffness:
         self._R = self._Rt = self._Rs = None
         self._data: np.ndarray | None = None
         self._free_key: bytes | None = None
-        self._free_ops: tuple[sp.csr_matrix, sp.csr_matrix] | None = None  # free_matvec: gather, scatter
+        self._free_ops: tuple[sp.csr_matrix, ...] | None = None  # free_matvec: gathers and scatters
+        self._k0_ia: np.ndarray | None = None  # K₀ (groups) in (i, a) order, for _local_block
         self.products = 0
         self.assemblies = 0
 
@@ -65,34 +66,44 @@ class RotatedStiffness:
         if self._free_key != key:
             pos = np.full(self.ndof, -1)
             pos[free] = np.arange(free.size)
-            rows = pos[self._dofs]
-            keep = np.flatnonzero(rows >= 0)
-            scatter = sp.csr_matrix((np.ones(keep.size), (rows[keep], keep)), shape=(free.size, self._dofs.size))
-            self._free_ops = (scatter.T.tocsr(), scatter)
+            ops = []
+            # element DOFs in (e, a, i) order (single products) and in (e, i, a) order (blocks, see _local_block)
+            for dofs in (self._dofs, (self._cells[:, None, :] * 3 + np.arange(3)[None, :, None]).ravel()):
+                rows = pos[dofs]
+                keep = np.flatnonzero(rows >= 0)
+                scatter = sp.csr_matrix((np.ones(keep.size), (rows[keep], keep)), shape=(free.size, dofs.size))
+                ops += [scatter.T.tocsr(), scatter]
+            self._free_ops = tuple(ops)
             self._free_key = key
-        gather, scatter = self._free_ops
+        gather, scatter, gather_b, scatter_b = self._free_ops
 
         def product(pf: np.ndarray) -> np.ndarray:
-            return scatter @ (self._local(gather @ pf) if pf.ndim == 1 else self._local_block(gather @ pf))
+            if pf.ndim == 1:
+                return scatter @ self._local(gather @ pf)
+            return scatter_b @ self._local_block(gather_b @ pf)
 
         return product
 
     def _local_block(self, u: np.ndarray) -> np.ndarray:
-        """:meth:`_local` for ``m`` vectors at once, ``u [Ne·30, m]`` → ``[Ne·30, m]`` (3×3 and 30×30 products
-        with ``m`` columns instead of ``m`` passes)."""
+        """:meth:`_local` for ``m`` vectors at once, ``u [Ne·30, m]`` in ``(e, i, a)`` row order → the same
+        layout. As ``[Ne, 3, 10 m]`` the rotations are one 3×3 · 3×10m product per element, and ``K₀`` is
+        applied with its rows and columns permuted to ``(i, a)`` order."""
         ne, m = self._cells.shape[0], u.shape[1]
-        u = np.matmul(self._Rt[:, None], u.reshape(ne, 10, 3, m))  # Rᵀ p_a, columns side by side
+        u = np.matmul(self._Rt, u.reshape(ne, 3, 10 * m))  # Rᵀ p_a for all nodes a and columns
         order, bounds, k0t = self.model.k0_groups()
+        if self._k0_ia is None:  # K₀ in (i, a) order: [(i,a),(j,b)] = K₀[(a,i),(b,j)]
+            perm = (np.arange(10)[None, :] * 3 + np.arange(3)[:, None]).ravel()
+            self._k0_ia = np.ascontiguousarray(np.swapaxes(k0t, 1, 2)[:, perm][:, :, perm])
         u = u.reshape(ne, 30, m)
         if bounds is None:
-            y = np.matmul(np.swapaxes(k0t, 1, 2), u)
+            y = np.matmul(self._k0_ia, u)
         else:
             y = np.empty_like(u)
             for g in range(k0t.shape[0]):
                 sl = slice(bounds[g], bounds[g + 1])
-                np.matmul(k0t[g].T, u[sl], out=y[sl])
+                np.matmul(self._k0_ia[g], u[sl], out=y[sl])
         self.products += m
-        return np.matmul(self._Rs[:, None], y.reshape(ne, 10, 3, m)).reshape(ne * 30, m)
+        return np.matmul(self._Rs, y.reshape(ne, 3, 10 * m)).reshape(ne * 30, m)
 
     def data(self) -> np.ndarray:
         """CSR data of ``K`` on the pattern (assembled once per sub-step, on the first call)."""
