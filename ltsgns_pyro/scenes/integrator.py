@@ -40,7 +40,7 @@ MAX_CONTACT_ITERATIONS = 30
 WARM_START_ORDER = 4
 # Basis size of the Galerkin initial guess (solver.galerkin_guess): the best approximation of this sub-step's Δv
 # in the span of the last GALERKIN_BASIS sub-steps' Δv (8 products per solve; measured on tissue seeds 2 / 4:
-# 449 / 503 CG iterations and 12 / 14 factorisations against 733 / 685 and 17 / 21 with the extrapolation).
+# ~450 / ~500 CG iterations and 11–12 / 14–15 factorisations against 733 / 685 and 17 / 21 with the extrapolation).
 GALERKIN_BASIS = 8
 
 

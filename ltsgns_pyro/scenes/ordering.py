@@ -3,7 +3,7 @@
 SuperLU's minimum-degree orderings work on single DOFs and know nothing of the mesh. On the tissue slab
 (a 19 × 19 node grid, five node layers) a nested dissection of the *node* graph by coordinate planes fills
 less and, above all, gives SuperLU larger supernodes: its float32 factorisation of the tissue's free block
-takes about half the time (52 vs 108 ms CPU, 1.94 M vs 2.10 M entries in ``L + U``) and a triangular solve
+takes about half the time (~50 vs 108 ms CPU, 1.97 M vs 2.10 M entries in ``L + U``) and a triangular solve
 pair ~15 % less (measured on a seed-2 matrix, ``benchmarks/bench_scenes.py``).
 
 :func:`nested_dissection` splits a node set by the plane ``x_axis = c`` (axis of the largest extent, ``c``
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-LEAF_NODES = 8  # node sets this small are not split further (fill: 1.94 M at 8, 1.99 M at 32, 2.5 M at 128)
+LEAF_NODES = 8  # node sets this small are not split further (tissue fill: 1.95 M at 4, 1.97 M at 8, 1.99 M at 16)
 CANDIDATE_PLANES = 4  # coordinate values closest to the median tried as the splitting plane
 
 

@@ -2,10 +2,12 @@
 
 The system matrix ``A = M + h D + h² K`` changes slowly between sub-steps (only the element rotations
 move), so a factorisation stays an excellent preconditioner for many sub-steps. :class:`StepSolver`
-keeps the last SuperLU factorisation (single precision, symmetric mode, ``MMD_AT_PLUS_A`` ordering) and
-solves with preconditioned conjugate gradients in double precision (``A`` is SPD) to ``rtol``; it
-refactorises when CG needs more than ``max_iter`` iterations, or when the step length changes. Small
-systems are solved directly (dense Cholesky below ``DENSE_MAX_DOFS``).
+keeps the last SuperLU factorisation (single precision, symmetric mode; ordering: nested dissection of the
+node graph when ``node_coords`` is set, ``ordering.py``, else ``MMD_AT_PLUS_A``) and solves with
+preconditioned conjugate gradients in double precision (``A`` is SPD) to ``rtol``, started from the Galerkin
+guess in the span of earlier solutions when given (:func:`galerkin_guess`); it refactorises when CG needs
+more than ``max_iter`` iterations, or when the step length changes. Small systems are solved directly
+(dense Cholesky below ``DENSE_MAX_DOFS``).
 
 **Corotated preconditioner.** In a corotational model most of the change of ``A`` between sub-steps is
 rotation: ``A_now ≈ Q A_old Qᵀ`` with ``Q`` the block-diagonal per-node rotation since the
@@ -84,7 +86,7 @@ def galerkin_guess(a, b: np.ndarray, basis: np.ndarray, fallback: np.ndarray | N
 
     Costs ``m`` products with ``a``. With the last 8 sub-steps' ``Δv`` as the basis it starts CG far closer than
     the polynomial extrapolation of ``integrator.WARM_START_ORDER`` (which lies in that span): tissue seeds
-    2 / 4 need 449 / 503 CG iterations and 12 / 14 factorisations instead of 733 / 685 and 17 / 21.
+    2 / 4 need ~450 / ~500 CG iterations and 11–12 / 14–15 factorisations instead of 733 / 685 and 17 / 21.
     ``fallback`` is returned if the small system is singular or the result is not finite.
     """
     q, _ = np.linalg.qr(basis)
