@@ -24,7 +24,7 @@ def element_model(nodes: np.ndarray, cells: np.ndarray, youngs_modulus: float,
     return CorotationalP1.build(nodes, cells, youngs_modulus, poisson_ratio)
 
 
-_CACHE_SIZE = 8
+_CACHE_SIZE = 4  # a tissue P2 model holds ~17 MB (K₀ and its Kronecker form): at most ~70 MB per worker
 _models: OrderedDict[tuple, CorotationalP1 | CorotationalP2] = OrderedDict()
 
 
