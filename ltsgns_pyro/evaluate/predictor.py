@@ -58,15 +58,21 @@ class Predictor(Protocol):
     def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction: ...
 
 
-#: Cache-sized pieces of a target evaluation: at most this many (sample, node) rows through the decoder and
-#: this many (sample, node, context frame) ProDMP queries per chunk. Measured on a tissue batch (10 tasks,
-#: 361 nodes, 60 samples, one core): chunks of ~10 samples were 1.5–1.8× faster than one call at C = 1…30.
+#: Cache-sized pieces of a mesh-context target evaluation on the CPU: at most this many (sample, node) rows
+#: through the decoder and this many (sample, node, context frame) ProDMP queries per chunk. Measured on a tissue
+#: batch (10 tasks, 361 nodes, 60 samples, one core): chunks of ~10 samples were 1.5–1.8× faster than one call
+#: at C = 1…30. Point-cloud context is not chunked: its nearest-neighbour search finds candidates once per call
+#: around the sample mean, and in chunks of 9 samples the tissue target got 1.45× slower at C = 10.
 TARGET_CHUNK_ROWS = 2**15
 TARGET_CHUNK_QUERIES = 2**20
 
 
-def target_sample_chunk(batch: TaskBatch) -> int:
-    """Samples per chunk of :func:`fast_target` for ``batch`` (:data:`TARGET_CHUNK_ROWS`, ``..._QUERIES``)."""
+def target_sample_chunk(batch: TaskBatch) -> int | None:
+    """Samples per chunk of :func:`fast_target` for ``batch`` (:data:`TARGET_CHUNK_ROWS`, ``..._QUERIES``);
+    ``None`` (one call) for point-cloud context and for a batch on an accelerator (a chunk would cost a
+    device synchronisation each)."""
+    if batch.context_pos is None or batch.anchor_pos.device.type != "cpu":
+        return None
     rows = batch.num_tasks * batch.anchor_pos.shape[-2]
     return max(1, min(TARGET_CHUNK_ROWS // rows, TARGET_CHUNK_QUERIES // (rows * max(batch.context_size, 1))))
 
