@@ -310,3 +310,15 @@ def test_evaluate_gives_predictors_the_boundary_condition_but_not_the_truth():
     free = ~torch.as_tensor(np.stack([t.prescribed for t in TRAJS]))[:, None, :, None].expand_as(truth)
     want = (truth[:, 1:] * free[:, 1:]).square().double().mean(dim=(1, 2, 3)).mean()
     assert res.row("spy", 2)["rollout_mse"] == pytest.approx(float(want), rel=1e-6)
+
+
+def test_coverage_is_one_fraction_per_task_with_its_own_free_nodes():
+    # two tasks with different free-node counts: task 0 counts nodes 0-2 (2 of 3 inside), task 1 nodes 0-1 (both)
+    draws = torch.linspace(-1, 1, 101).reshape(101, 1, 1, 1, 1).expand(101, 2, 3, 4, 2).clone()
+    truth = torch.zeros(2, 3, 4, 2)
+    truth[0, :, 2] = 5.0
+    truth[:, :, 3] = 9.0
+    free = torch.tensor([[True, True, True, False], [True, True, False, False]])
+    cov = interval_coverage(draws, truth, torch.arange(3), free=free)
+    assert cov.shape == (2,)
+    torch.testing.assert_close(cov, torch.tensor([2 / 3, 1.0], dtype=torch.float64))

@@ -59,7 +59,7 @@ def interval_coverage(
         raise ValueError(f"interval_coverage: free must be a bool mask [B, N] = {[t.shape[0], t.shape[2]]}, "
                          f"got {free.dtype} {tuple(free.shape)}")
     w = free.to(inside.dtype)[:, None, :, None]
-    counted = w.sum(dim=(-1, -2)) * t.shape[1] * t.shape[3]
+    counted = w.sum(dim=(-1, -2, -3)) * t.shape[1] * t.shape[3]  # [B]: free nodes × steps × DOFs per task
     if bool((counted == 0).any()):
         raise ValueError("interval_coverage: a task has no free node to count")
     return (inside * w).sum(dim=(-1, -2, -3)) / counted
