@@ -21,15 +21,19 @@ def _sizes(text: str) -> tuple[int, int, int]:
     return sizes  # type: ignore[return-value]
 
 
-def _positive_int(text: str) -> int:
-    """``--substeps``: an integer >= 1."""
-    try:
-        val = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--substeps: expected an integer >= 1, got {text!r}") from None
-    if val < 1:
-        raise argparse.ArgumentTypeError(f"--substeps: must be >= 1, got {val}")
-    return val
+def _at_least_one(flag: str):
+    """An argparse ``type`` for ``flag``: an integer >= 1, else an error naming the flag."""
+
+    def parse(text: str) -> int:
+        try:
+            val = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{flag}: expected an integer >= 1, got {text!r}") from None
+        if val < 1:
+            raise argparse.ArgumentTypeError(f"{flag}: must be >= 1, got {val}")
+        return val
+
+    return parse
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -149,17 +153,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _workers(text: str) -> int:
-    """``experiment --workers``: an integer >= 1."""
-    try:
-        val = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--workers: expected an integer >= 1, got {text!r}") from None
-    if val < 1:
-        raise argparse.ArgumentTypeError(f"--workers: must be >= 1, got {val}")
-    return val
-
-
 def cmd_experiment(args: argparse.Namespace) -> int:
     """Run (or resume) an experiment grid: OUT/results.csv, OUT/summary.md, OUT/figures/; ``--workers N`` runs
     its cells in N processes (``--threads`` torch threads each). A failed cell of a parallel grid: exit 1."""
@@ -221,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     x = sub.add_parser("experiment", help="a resumable grid of (method, seed, context type) runs from a TOML file")
     x.add_argument("file", help="experiment TOML (see experiments/)")
     x.add_argument("--out", required=True, help="output folder (results.csv, summary.md, figures/, runs/, data/)")
-    x.add_argument("--workers", type=_workers, default=1,
+    x.add_argument("--workers", type=_at_least_one("--workers"), default=1,
                    help="worker processes running cells in parallel (default 1: this process)")
     x.add_argument("--threads", type=int, default=None,
                    help="torch threads per worker (default: torch's; with --workers N, torch's // N)")
@@ -235,7 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="base seed (each trajectory's seed is derived and stored)")
     g.add_argument("--nu", default="discrete", help="'discrete' {-0.9, 0, 0.49}, 'uniform' U[-0.9, 0.49], or a value")
     g.add_argument("--workers", type=int, default=2, help="worker processes")
-    g.add_argument("--substeps", type=_positive_int, default=None,
+    g.add_argument("--substeps", type=_at_least_one("--substeps"), default=None,
                    help="sub-steps per frame (default: the task's, chosen by a refinement study)")
     g.add_argument("--shard", default=None, metavar="I/N", help="generate only shard I of N (0-based); see `merge`")
     g.set_defaults(func=cmd_generate)

@@ -245,13 +245,19 @@ def test_nested_dissection_fills_less_and_solves():
     np.testing.assert_allclose(y, ref, atol=1e-8 * np.abs(ref).max())
 
 
-def test_free_matvec_equals_full_product_on_the_free_dofs():
-    """``RotatedStiffness.free_matvec`` is ``(K p)_f`` with the prescribed DOFs of ``p`` zero."""
+def rotated_slab_operator(seed: int) -> tuple[int, RotatedStiffness]:
+    """Node count and the matrix-free stiffness of ``slab_model()`` at random element rotations (``seed``)."""
     nodes, model = slab_model()
     n = nodes.shape[0]
     pat = Pattern(model.cells, n, 3)
     op = RotatedStiffness(model, n, lambda R: pat.assemble(model.stiffness_blocks(R)))
-    op.update(random_rotations(model.cells.shape[0], 11))
+    op.update(random_rotations(model.cells.shape[0], seed))
+    return n, op
+
+
+def test_free_matvec_equals_full_product_on_the_free_dofs():
+    """``RotatedStiffness.free_matvec`` is ``(K p)_f`` with the prescribed DOFs of ``p`` zero."""
+    n, op = rotated_slab_operator(11)
     free = np.arange(12, 3 * n - 6)
     pf = np.random.default_rng(12).normal(size=free.size)
     p = np.zeros(3 * n)
@@ -291,11 +297,7 @@ def test_shared_models_and_patterns_are_cached_per_mesh_and_material():
 
 def test_free_matvec_of_a_block_equals_column_products():
     """A block ``[n_free, m]`` gives the products of its columns."""
-    nodes, model = slab_model()
-    n = nodes.shape[0]
-    pat = Pattern(model.cells, n, 3)
-    op = RotatedStiffness(model, n, lambda R: pat.assemble(model.stiffness_blocks(R)))
-    op.update(random_rotations(model.cells.shape[0], 15))
+    n, op = rotated_slab_operator(15)
     free = np.arange(12, 3 * n)
     block = np.random.default_rng(16).normal(size=(free.size, 5))
     prod = op.free_matvec(free)
