@@ -1,14 +1,15 @@
 """Benchmark the ground-truth scene generators (SPEC §1, issue 2).
 
 Times one trajectory per seed for each task, a tissue trajectory with the current linear solver (matrix-free
-P2 stiffness products, refactorisation by the drift rule with the reused nested-dissection ordering, CG started
-from the Galerkin guess in the span of the last sub-steps' solutions) against the previous one (step matrix
-assembled every sub-step, refactorisation only when a solve needs more than ``REFACTOR_ITER`` iterations,
-SuperLU's ordering recomputed, the extrapolated initial guess) in the same process, alternating, with the
-accuracy check (max position difference relative to the largest displacement), and a plate scene with vs
-without its contact effect (the same scene minus ``disk_contact``, same sub-steps). Both tissue solvers share
-the element kernels of this version (the batched polar decomposition, grouped ``K₀``), so the ratio is the
-linear solver's share only.
+P2 stiffness products, CHOLMOD's Cholesky factor as preconditioner, refactorisation by the drift rule with the
+reused nested-dissection ordering, CG started from the Galerkin guess in the span of the last sub-steps'
+solutions) against the same with generator version 5's SuperLU float32 preconditioner and against the
+previous one (step matrix assembled every sub-step, refactorisation only when a solve needs more than
+``REFACTOR_ITER`` iterations, SuperLU's ordering recomputed, the extrapolated initial guess) in the same
+process, alternating, with the accuracy check (max position difference relative to the largest
+displacement), and a plate scene with vs without its contact effect (the same scene minus ``disk_contact``,
+same sub-steps). The tissue solvers share the element kernels of this version (the batched polar
+decomposition, grouped ``K₀``), so the ratios are the linear solver's share only.
 
 The tissue's cost depends on ν (seed 1, ν = 0, needs about half the CG iterations of ν = −0.9 or 0.49), so
 the tissue seeds cover the three discrete ν: the data-set estimate uses their mean.
@@ -64,18 +65,22 @@ def time_contact(seeds: range, repeats: int) -> tuple[float, float]:
 
 
 def time_tissue_solver(seed: int) -> dict[str, tuple[float, float, int, int, np.ndarray]]:
-    """One tissue trajectory with the previous and with the current linear solver:
+    """One tissue trajectory with the previous, the SuperLU-preconditioned (generator version 5's preconditioner:
+    float32 LU, ``FACTOR_COST`` 25) and the current linear solver (CHOLMOD's Cholesky factor, ``cholesky.py``):
     ``{label: (seconds, CPU seconds, CG iterations, factorisations, positions)}``, same process, alternating
     (CPU seconds of this process are less affected than wall time by other jobs sharing the core)."""
     out = {}
-    for label, new in (("previous solver", False), ("current solver", True)):
+    for label in ("previous solver", "SuperLU precond.", "current solver"):
         scene, _ = build_tissue_scene(seed)
         t0, c0 = time.perf_counter(), time.process_time()
         sim = Simulator(scene)
+        new = label != "previous solver"
         sim.matrix_free = sim.solver.reuse_ordering = new
         if not new:
             sim.solver.factor_cost = None
             sim.galerkin_basis = 0
+        if label == "SuperLU precond.":
+            sim.solver.cholmod, sim.solver.factor_cost = False, 25
         sim.settle(SETTLE_ITERATIONS)
         pos = sim.run(TISSUE_STEPS).positions
         out[label] = (time.perf_counter() - t0, time.process_time() - c0, sim.solver.cg_iterations,
@@ -97,13 +102,15 @@ def main(argv: list[str] | None = None) -> None:
     tissue, tissue_cpu = time_generator("tissue", tissue_seeds)
     rows.append(("tissue", tissue, tissue_cpu))
     policies = time_tissue_solver(4)
-    (t_old, c_old, _, _, p_old), (t_new, c_new, _, _, p_new) = policies.values()
-    diff = np.abs(p_new - p_old).max() / np.abs(p_old - p_old[0]).max()
+    (t_old, c_old, _, _, p_old), (t_lu, c_lu, _, _, p_lu), (t_new, c_new, _, _, p_new) = policies.values()
+    scale = np.abs(p_old - p_old[0]).max()
+    diff, diff_lu = np.abs(p_new - p_old).max() / scale, np.abs(p_new - p_lu).max() / scale
     for label, (t, c, it, nf, _) in policies.items():
         print(f"tissue seed 4 (nu=0.49), {label:<16}{t:8.3f} s ({c:7.3f} s CPU)  {it:5d} CG iterations  "
               f"{nf:3d} factorisations")
-    print(f"tissue solver speed-up {t_old / t_new:.2f}x wall, {c_old / c_new:.2f}x CPU; "
-          f"max |x_new - x_old| / max displacement = {diff:.2e}")
+    print(f"tissue solver speed-up {t_old / t_new:.2f}x wall, {c_old / c_new:.2f}x CPU "
+          f"(over the SuperLU preconditioner {t_lu / t_new:.2f}x wall, {c_lu / c_new:.2f}x CPU); "
+          f"max |x_new - x_old| / max displacement = {diff:.2e} ({diff_lu:.2e} vs SuperLU)")
     t_with, t_without = time_contact(range(100, 100 + max(2, n_plate // 2)), repeats)
     share = (t_with - t_without) / t_without
     print(f"{'task':<8}{'n':>4}{'mean s':>10}{'min s':>10}{'max s':>10}{'CPU s':>10}{'dataset (2 workers)':>22}"

@@ -9,6 +9,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
 from ltsgns_pyro.scenes import Simulator
+from ltsgns_pyro.scenes.cholesky import CholmodReuse
 from ltsgns_pyro.scenes.elasticity import _polar_3d
 from ltsgns_pyro.scenes.elements import shared_element_model
 from ltsgns_pyro.scenes.mesh import tet_slab_p2
@@ -236,13 +237,44 @@ def test_nested_dissection_fills_less_and_solves():
     q = dof_order(order, 3)
     nd = factorize(a[q][:, q].tocsc(), "NATURAL")
     assert nd.L.nnz + nd.U.nnz < lu.L.nnz + lu.U.nnz
-    solver = StepSolver(rtol=1e-10, direct_max_dofs=0)
-    solver.node_coords = coords
     b = np.random.default_rng(10).normal(size=a.shape[0])
+    ref = spsolve(a, b)
+    solver = StepSolver(rtol=1e-10, direct_max_dofs=0)
+    solver.node_coords, solver.cholmod = coords, False  # SuperLU's LU in the nested-dissection order
     y = solver.solve(a, b, key=1.0)
     np.testing.assert_array_equal(solver._symbolic.q, q)
-    ref = spsolve(a, b)
     np.testing.assert_allclose(y, ref, atol=1e-8 * np.abs(ref).max())
+    solver = StepSolver(rtol=1e-10, direct_max_dofs=0)
+    solver.node_coords = coords  # default: CHOLMOD's Cholesky factor in the same order
+    y = solver.solve(a, b, key=1.0)
+    assert isinstance(solver._lu, CholmodReuse) and solver._symbolic is None
+    np.testing.assert_allclose(y, ref, atol=1e-8 * np.abs(ref).max())
+    assert solver.cg_iterations <= 1  # a float64 Cholesky factor of the matrix itself: (nearly) exact
+
+
+def test_cholmod_factor_solves_every_matrix_on_its_pattern_and_refuses_an_indefinite_one():
+    """:class:`CholmodReuse` (one symbolic analysis, refactorised per matrix) solves each SPD matrix of the
+    pattern to float64 accuracy; a non-positive-definite one raises ``ArithmeticError`` (the solver then
+    factorises with SuperLU instead)."""
+    a, _ = spd_system(0)
+    a2, _ = spd_system(1)
+    order = np.random.default_rng(3).permutation(a.shape[0])  # any elimination order is exact
+    chol = CholmodReuse(a, order)
+    b = np.random.default_rng(4).normal(size=a.shape[0])
+    for mat in (a, a2, a):
+        assert chol.matches(mat)
+        chol.factorize(mat)
+        ref = spsolve(mat, b)
+        np.testing.assert_allclose(chol.solve(b), ref, atol=1e-10 * np.abs(ref).max())
+    assert not chol.matches(a[1:][:, 1:].tocsc())
+    indefinite = (a - 2.0 * sp.identity(a.shape[0]) * a.diagonal().max()).tocsc()
+    with pytest.raises(ArithmeticError):
+        chol.factorize(indefinite)
+    chol.factorize(a2)  # usable again after the refusal
+    np.testing.assert_allclose(chol.solve(b), spsolve(a2, b), atol=1e-10 * np.abs(spsolve(a2, b)).max())
+    solver = StepSolver(rtol=1e-10, direct_max_dofs=0)
+    solver.node_coords = np.repeat(np.arange(a.shape[0] // 3, dtype=np.float64)[:, None], 3, axis=1)
+    assert solver._factor_cholmod(a) and not solver._factor_cholmod(indefinite)  # False: SuperLU factorises
 
 
 def rotated_slab_operator(seed: int) -> tuple[int, RotatedStiffness]:

@@ -20,6 +20,7 @@ from ltsgns_pyro.scenes import (
     simulate,
     tissue_youngs_modulus,
 )
+from ltsgns_pyro.scenes import tissue as tissue_module
 from ltsgns_pyro.scenes.contact import segment_gaps
 from ltsgns_pyro.scenes.elements import element_model
 from ltsgns_pyro.scenes.mesh import boundary_segments, edges_from_cells, grid_triangles, tet_slab_p2
@@ -154,6 +155,29 @@ def test_tissue_generator_deterministic_and_shaped(tissue_run):
         return 0.5 * np.linalg.norm(np.cross(x[a.faces[:, 1]] - x[a.faces[:, 0]], x[a.faces[:, 2]] - x[a.faces[:, 0]]),
                                     axis=1)
     assert (areas(a.mesh_pos[-1]) / areas(a.mesh_pos[0])).min() > 0.5  # the recorded surface is not crushed
+
+
+def test_tissue_settled_state_is_cached_and_bit_identical(monkeypatch):
+    """A scene with the gripped column and material of an earlier one starts from its cached settled state:
+    no settle, and the trajectory is bit-identical to one settled afresh; another material settles anew."""
+    tissue_module._settled.clear()
+    settles = []
+    real = Simulator.settle
+    monkeypatch.setattr(Simulator, "settle", lambda sim, *a, **k: settles.append(1) or real(sim, *a, **k))
+    seed = 5
+    scene, params = build_tissue_scene(seed)
+    fresh = Simulator(scene)
+    real(fresh, SETTLE_ITERATIONS)
+    ref = fresh.run(2).positions
+    first = generate_tissue(seed, num_steps=2)
+    assert len(settles) == 1
+    again = generate_tissue(seed, num_steps=2)
+    assert len(settles) == 1  # cached
+    per = N_SIDE * N_SIDE
+    np.testing.assert_array_equal(again.mesh_pos, first.mesh_pos)
+    np.testing.assert_array_equal(first.mesh_pos, ref[:, MID_LAYER * per:(MID_LAYER + 1) * per])
+    other = generate_tissue(seed, nu=0.2, num_steps=2)  # same column, another material
+    assert len(settles) == 2 and not np.array_equal(other.mesh_pos[0], first.mesh_pos[0])
 
 
 def test_tissue_youngs_modulus_interpolation():

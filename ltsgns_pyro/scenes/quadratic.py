@@ -113,12 +113,12 @@ class CorotationalP2:
 
     def jacobians(self, x: np.ndarray) -> np.ndarray:
         """Smallest ``det F`` per element over the 4 quadrature points, the 4 corners and the centroid."""
-        if self._grads_all is None:  # the 9 points' gradients side by side: one product gives all F
-            self._grads_all = np.concatenate([self.grads_c, *self.grads_q, *self.grads_v], axis=2)  # [Ne, 10, 27]
+        if self._grads_all is None:  # the 9 points' gradients stacked: one product gives all Fᵀ
+            g = np.concatenate([self.grads_c, *self.grads_q, *self.grads_v], axis=2)  # [Ne, 10, (p, j)]
+            self._grads_all = np.ascontiguousarray(np.swapaxes(g, 1, 2))  # [Ne, (p, j), 10]
         ne = self.cells.shape[0]
-        F = np.matmul(np.swapaxes(x[self.cells], 1, 2), self._grads_all)  # [Ne, 3, (p, j)]
-        F = F.reshape(ne, 3, 9, 3).transpose(0, 2, 1, 3).reshape(ne * 9, 3, 3)
-        return _det(F).reshape(ne, 9).min(axis=1)
+        Ft = np.matmul(self._grads_all, x[self.cells])  # [Ne, (p, j), i] = F[i, j] at point p: no transpose copy
+        return _det(Ft.reshape(ne * 9, 3, 3)).reshape(ne, 9).min(axis=1)  # det Fᵀ = det F
 
     def lumped_mass_shares(self) -> np.ndarray:
         """``[Ne, 10]`` fraction of each element's mass given to each node (HRZ lumping)."""

@@ -1,13 +1,14 @@
-"""Linear solves of the implicit step (SPEC §1 solver facts): SuperLU, reused as a CG preconditioner.
+"""Linear solves of the implicit step (SPEC §1 solver facts): a reused factorisation as a CG preconditioner.
 
 The system matrix ``A = M + h D + h² K`` changes slowly between sub-steps (only the element rotations
 move), so a factorisation stays an excellent preconditioner for many sub-steps. :class:`StepSolver`
-keeps the last SuperLU factorisation (single precision, symmetric mode; ordering: nested dissection of the
-node graph when ``node_coords`` is set, ``ordering.py``, else ``MMD_AT_PLUS_A``) and solves with
-preconditioned conjugate gradients in double precision (``A`` is SPD) to ``rtol``, started from the Galerkin
-guess in the span of earlier solutions when given (:func:`galerkin_guess`); it refactorises when CG needs
-more than ``max_iter`` iterations, or when the step length changes. Small systems are solved directly
-(dense Cholesky below ``DENSE_MAX_DOFS``).
+keeps the last factorisation — CHOLMOD's float64 Cholesky factor in the nested-dissection order of the node
+graph when ``node_coords`` is set (``cholesky.py``, ``ordering.py``; 3× cheaper to factorise and 1.4× to apply
+than SuperLU's float32 LU), else SuperLU's (single precision, symmetric mode, ``MMD_AT_PLUS_A``) — and
+solves with preconditioned conjugate gradients in double precision (``A`` is SPD) to ``rtol``, started from
+the Galerkin guess in the span of earlier solutions when given (:func:`galerkin_guess`); it refactorises
+when CG needs more than ``max_iter`` iterations, or when the step length changes. Small systems are solved
+directly (dense Cholesky below ``DENSE_MAX_DOFS``).
 
 **Corotated preconditioner.** In a corotational model most of the change of ``A`` between sub-steps is
 rotation: ``A_now ≈ Q A_old Qᵀ`` with ``Q`` the block-diagonal per-node rotation since the
@@ -23,23 +24,24 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from .cholesky import CholmodReuse
 from .operator import LazyMatrix, assembled
 from .ordering import dof_order, nested_dissection, node_graph
 
 DIRECT_MAX_DOFS = 1500
 DENSE_MAX_DOFS = 400  # below this a dense Cholesky is faster than SuperLU (the plate: 144 free DOFs)
-# Refactorise once a solve needs more CG iterations than this. A float32 factorisation of the tissue
-# (5085 free DOFs) costs about as much as 40-60 preconditioned iterations, and the count grows by ~1 per
-# 10 sub-steps as the body rotates away from the factorised state; measured in benchmarks/bench_scenes.py.
+# Refactorise once a solve needs more CG iterations than this (the count grows by ~1 per 10 sub-steps as the
+# body rotates away from the factorised state; measured in benchmarks/bench_scenes.py).
 REFACTOR_ITER = 8
 # ... and once the iterations lost to the preconditioner's drift pay for a new one (the "rent or buy" rule):
 # the excess of each solve's iterations over the fewest any solve needed since the factorisation, summed, reaches
-# FACTOR_COST, the cost of a factorisation (assembly + float32 SuperLU with the reused ordering, 79 ms CPU) in
-# CG iterations (a triangular-solve pair 2.7 ms, a product and vector work ~0.8 ms): about 23. A fresh float32
-# factorisation of the tissue reduces the residual ~1e5-fold per iteration, one 200 sub-steps old only ~3-fold.
-# The rule counts iterations only, so it is deterministic. Tissue seeds 1, 2, 4 (ν = 0, −0.9, 0.49), iterations
-# + 30 × factorisations: 3412 without the rule, 3650 / 3222 / 3079 with a cost of 8 / 15 / 25.
-FACTOR_COST = 25
+# FACTOR_COST, the cost of a factorisation in CG iterations. With CHOLMOD (cholesky.py) a factorisation is the
+# assembly (~8 ms CPU) and the numeric Cholesky (~15-20 ms), an iteration a solve (~0.8-1.7 ms) plus a product and
+# vector work (~1 ms): about 10. (SuperLU's float32 LU, 79 ms with its assembly, made it about 23.) The rule counts
+# iterations only, so it is deterministic. Tissue seeds 1, 2, 4 (ν = 0, −0.9, 0.49) together, CG iterations /
+# factorisations with a cost of 6 / 8 / 10 / 13 / 25: 917 / 55, 936 / 50, 985 / 44, 1048 / 39, 1200 / 29
+# (iterations + 10 × factorisations: 1467, 1436, 1425, 1438, 1490).
+FACTOR_COST = 10
 
 
 def factorize(a: sp.csc_matrix, ordering: str = "MMD_AT_PLUS_A"):
@@ -89,15 +91,22 @@ def galerkin_guess(a, b: np.ndarray, basis: np.ndarray, fallback: np.ndarray | N
     2 / 4 need ~450 / ~500 CG iterations and 11–12 / 14–15 factorisations instead of 733 / 685 and 17 / 21.
     ``fallback`` is returned if the small system is singular or the result is not finite.
     """
+    guess = galerkin_guess_and_product(a, b, basis)
+    return fallback if guess is None else guess[0]
+
+
+def galerkin_guess_and_product(a, b: np.ndarray, basis: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """:func:`galerkin_guess` ``x`` and its product ``a x = (a Q) y`` from the block product the guess needs
+    anyway, which saves CG its initial product; ``None`` if the small system is singular or not finite."""
     q, _ = np.linalg.qr(basis)
     aq = a @ q  # one block product (operator.RotatedStiffness.free_matvec takes [n, m])
     g = q.T @ aq
     try:
         y = np.linalg.solve(0.5 * (g + g.T), q.T @ b)
     except np.linalg.LinAlgError:
-        return fallback
+        return None
     x = q @ y
-    return x if np.isfinite(x).all() else fallback
+    return (x, aq @ y) if np.isfinite(x).all() else None
 
 
 class StepSolver:
@@ -119,6 +128,10 @@ class StepSolver:
         self._lu = None
         self._perm: np.ndarray | None = None  # the cached factorisation is of A[perm][:, perm] (SymbolicReuse)
         self._symbolic: SymbolicReuse | None = None
+        self._chol: CholmodReuse | None = None
+        # with node_coords set: the preconditioner is CHOLMOD's float64 Cholesky factor (cholesky.py) in the
+        # nested-dissection order; False: SuperLU's float32 LU (SymbolicReuse)
+        self.cholmod = True
         self.reuse_ordering = True  # False: SuperLU recomputes the ordering at every factorisation
         # reference coordinates [n / d, d] of the unknowns' nodes (d DOFs per node): nested-dissection ordering
         # (ordering.py) instead of SuperLU's minimum degree; used only with reuse_ordering
@@ -132,6 +145,11 @@ class StepSolver:
         """Cache a single-precision factorisation of ``a`` as the preconditioner (1.5× faster than float64;
         CG in float64 still converges to ``rtol``)."""
         m = assembled(a)
+        if self._factor_cholmod(m):
+            self._lu, self._perm, self._key, self._rot, self._stale = self._chol, None, key, rot, False
+            self._fewest, self._excess = None, 0
+            self.factorizations += 1
+            return self._lu
         if self.reuse_ordering and self._symbolic is None and self.node_coords is not None:
             block = m.shape[0] // self.node_coords.shape[0]
             if block * self.node_coords.shape[0] == m.shape[0]:
@@ -146,6 +164,23 @@ class StepSolver:
         self._fewest, self._excess = None, 0
         self.factorizations += 1
         return self._lu
+
+    def _factor_cholmod(self, m: sp.csc_matrix) -> bool:
+        """Factorise ``m`` with CHOLMOD (``cholmod`` and ``reuse_ordering`` on, ``node_coords`` set); ``False``
+        if not used or ``m`` is not numerically positive definite (SuperLU then factorises it)."""
+        if not (self.cholmod and self.reuse_ordering and self.node_coords is not None):
+            return False
+        if self._chol is None or not self._chol.matches(m):
+            block = m.shape[0] // self.node_coords.shape[0]
+            if block * self.node_coords.shape[0] != m.shape[0]:
+                return False
+            order = nested_dissection(self.node_coords, node_graph(m, block))
+            self._chol = CholmodReuse(m, dof_order(order, block))
+        try:
+            self._chol.factorize(m)
+        except ArithmeticError:
+            return False
+        return True
 
     def solve(self, a: sp.csc_matrix | LazyMatrix, b: np.ndarray, key: float, reuse: bool = True,
               rot: np.ndarray | None = None, x0: np.ndarray | None = None,
@@ -167,9 +202,12 @@ class StepSolver:
         if self._lu is None or self._key != key or self._stale:
             self._factor(a, key, rot)
         start = self.cg_iterations
+        ax0 = None
         if basis is not None and basis.shape[1] >= 2:
-            x0 = galerkin_guess(a, b, basis, x0)
-        x, ok = self._pcg(a, b, rot, x0)
+            guess = galerkin_guess_and_product(a, b, basis)
+            if guess is not None:
+                x0, ax0 = guess
+        x, ok = self._pcg(a, b, rot, x0, ax0)
         if not ok:  # stale preconditioner: refactorise and iterate again; float64 direct solve as last resort
             self._factor(a, key, rot)
             x, ok = self._pcg(a, b, rot, x0)
@@ -187,6 +225,8 @@ class StepSolver:
         lu32, perm = self._lu, self._perm
 
         def lu_solve(r: np.ndarray) -> np.ndarray:
+            if isinstance(lu32, CholmodReuse):
+                return lu32.solve(r)
             if perm is None:
                 return lu32.solve(r.astype(np.float32)).astype(np.float64)
             x = np.empty_like(r)
@@ -196,24 +236,27 @@ class StepSolver:
         if rot is None or self._rot is None:
             return lu_solve
         q = np.matmul(rot, np.swapaxes(self._rot, 1, 2))  # rotation since the factorisation, per node
-        qt = np.swapaxes(q, 1, 2).copy()
-        d = q.shape[1]
+        # block-diagonal Q and Qᵀ as BSR matrices: a product is 2.5x cheaper than the batched 3x3 matmul
+        n, d = q.shape[0], q.shape[1]
+        blocks = (np.arange(n), np.arange(n + 1))
+        qm = sp.bsr_matrix((q, *blocks), shape=(n * d, n * d))
+        qtm = sp.bsr_matrix((np.swapaxes(q, 1, 2), *blocks), shape=(n * d, n * d))
 
         def apply(r: np.ndarray) -> np.ndarray:
-            y = lu_solve(np.matmul(qt, r.reshape(-1, d, 1)).ravel())
-            return np.matmul(q, y.reshape(-1, d, 1)).ravel()
+            return qm @ lu_solve(qtm @ r)
 
         return apply
 
     def _pcg(self, a: sp.csc_matrix | LazyMatrix, b: np.ndarray, rot: np.ndarray | None = None,
-             x0: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
-        """Conjugate gradients preconditioned with the cached factorisation; ``(x, converged)``."""
+             x0: np.ndarray | None = None, ax0: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+        """Conjugate gradients preconditioned with the cached factorisation; ``(x, converged)``. ``ax0``: the
+        product ``a x0`` when known (:func:`galerkin_guess_and_product`)."""
         lu = self._preconditioner(rot)
         bn = np.linalg.norm(b)
         if bn == 0.0:
             return np.zeros_like(b), True
         x = lu(b) if x0 is None else np.array(x0, dtype=np.float64)
-        r = b - a @ x
+        r = b - (a @ x if x0 is None or ax0 is None else ax0)
         tol = self.rtol * bn
         if np.linalg.norm(r) <= tol:
             return x, True

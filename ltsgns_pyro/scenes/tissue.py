@@ -22,9 +22,16 @@ Design (documented choices where SPEC §1 leaves room):
   piecewise-linearly between those three points. Rayleigh α = β = 0.1; frame ``dt = 0.01 s``.
 * Frame 0 is the quasi-static gravity-loaded state with the gripper holding its node (``settle``).
 * All random draws happen in a fixed order whatever ``nu`` is, so a seed fixes the geometry.
+* The settled frame 0 depends only on the gripped column and the material (not on the motion): a generating
+  process keeps the last ``SETTLE_CACHE_SIZE`` of them (:func:`settled_simulator`). The data set has 19 × 3
+  such scenes (discrete ν), so most of its trajectories skip the settle (5–12 % of a trajectory's CPU time)
+  and are bit-identical to a fresh settle: the later sub-steps start from the same state with a solver that
+  refactorises at the first sub-step either way.
 """
 
 from __future__ import annotations
+
+from collections import OrderedDict
 
 import numpy as np
 
@@ -48,6 +55,8 @@ TISSUE_DT = 0.01
 TISSUE_STEPS = 100
 TISSUE_E = (10e3, 80e3, 30e3)
 SETTLE_ITERATIONS = 6
+SETTLE_CACHE_SIZE = 64  # settled positions (43 KB each) of the last scenes: 19 columns x 3 discrete ν fit
+_settled: OrderedDict[tuple, np.ndarray] = OrderedDict()
 
 
 def tissue_youngs_modulus(nu: float) -> float:
@@ -105,6 +114,24 @@ def tissue_prescribed_for_seed(seed: int) -> np.ndarray:
     return tissue_prescribed(build_tissue_scene(seed)[0])
 
 
+def settled_simulator(scene: Scene, gripper_column: int) -> Simulator:
+    """A :class:`Simulator` of ``scene`` (built by :func:`build_tissue_scene`) at its quasi-static frame 0
+    (``settle``), the settled positions taken from the process's cache when a scene with the same gripped
+    column and material was settled before (SPEC §1, Tissue Manipulation; see the module docstring)."""
+    sim = Simulator(scene)
+    key = (int(gripper_column), float(scene.poisson_ratio), float(scene.youngs_modulus), SETTLE_ITERATIONS)
+    x = _settled.get(key)
+    if x is None:
+        sim.settle(SETTLE_ITERATIONS)
+        _settled[key] = sim.x.copy()
+        while len(_settled) > SETTLE_CACHE_SIZE:
+            _settled.popitem(last=False)
+    else:
+        _settled.move_to_end(key)
+        sim.x[:] = x  # settle leaves v = 0 and t = 0
+    return sim
+
+
 def generate_tissue(seed: int, nu: str | float = "discrete", substeps: int | None = None,
                    num_steps: int = TISSUE_STEPS) -> Trajectory:
     """Simulate one Tissue Manipulation trajectory (100 steps after the initial state), deterministic in seed.
@@ -113,8 +140,7 @@ def generate_tissue(seed: int, nu: str | float = "discrete", substeps: int | Non
     ``num_steps`` shortens the recording (refinement studies).
     """
     scene, params = build_tissue_scene(seed, nu, substeps)
-    sim = Simulator(scene)
-    sim.settle(SETTLE_ITERATIONS)
+    sim = settled_simulator(scene, params["gripper_column"])
     res = sim.run(num_steps)
     params["substeps"] = res.substeps
     per_layer = N_SIDE * N_SIDE
