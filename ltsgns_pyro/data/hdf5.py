@@ -43,11 +43,13 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 2  # 2: /traj_*/prescribed (prescribed-node mask)
 READABLE_SCHEMAS = (1, 2)
-GENERATOR_VERSION = "5"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue;
+GENERATOR_VERSION = "6"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue;
 # 4: fast tissue solver (matrix-free CG, drift-rule refactorisation, batched polar): same physics, positions
 # differ from version 3 within the solver tolerance (rounding-level bytes change); 5: tissue solver with the
 # nested-dissection ordering and the Galerkin initial guess: positions within ~2e-8 of version 4's (relative to
-# the largest displacement)
+# the largest displacement); 6: tissue preconditioner CHOLMOD's float64 Cholesky factor (scenes/cholesky.py)
+# instead of SuperLU's float32 LU, refactorised by the drift rule at FACTOR_COST 10 (was 25): CG stops at the same
+# residual test, positions within ~8e-9 of version 5's (relative to the largest displacement, seeds 1, 2, 4)
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
