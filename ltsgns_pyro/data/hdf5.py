@@ -49,7 +49,8 @@ GENERATOR_VERSION = "6"  # 2: trajectory seeds from inference.rng.derive_seed; 3
 # nested-dissection ordering and the Galerkin initial guess: positions within ~2e-8 of version 4's (relative to
 # the largest displacement); 6: tissue preconditioner CHOLMOD's float64 Cholesky factor (scenes/cholesky.py)
 # instead of SuperLU's float32 LU, refactorised by the drift rule at FACTOR_COST 10 (was 25): CG stops at the same
-# residual test, positions within ~8e-9 of version 5's (relative to the largest displacement, seeds 1, 2, 4)
+# residual test, positions within 3.8e-7 of version 5's (relative to the largest displacement; seeds 1-4 within
+# 7.7e-9, seed 5, a buckling ν = 0.49 edge-column case, 3.8e-7)
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
