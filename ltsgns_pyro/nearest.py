@@ -4,9 +4,13 @@ The Chamfer term needs, for every sample of z and every context frame, the neare
 predicted surface point and the nearest predicted point of each cloud point. Both come from **one** squared
 distance matrix per (sample, frame), computed by direct differences coordinate by coordinate (the same
 arithmetic as ``(a - b).square().sum(-1)``; no ``|a|² + |b|² − 2a·b`` cancellation) in blocks of rows sized to
-stay in a core's cache, in the working dtype; the clouds are shared by all samples (never copied per sample)
-and the ``[..., P1, P2]`` matrix of all samples is never materialised. Everything runs without gradient;
-:func:`ltsgns_pyro.likelihood.chamfer_distance` recomputes the distances at these indices with gradient.
+stay in a core's cache, in the working dtype, into buffers allocated once per call (a fresh multi-MiB block per
+row costs page faults that outweigh the arithmetic); the clouds are shared by all samples (never copied per
+sample) and the ``[..., P1, P2]`` matrix of all samples is never materialised. The arg-minima come from
+two-level reductions (:func:`_argmin_inner`, :func:`_argmin_outer`: value-only minima over groups, then the
+index inside the winning group), because ``min`` with indices costs several times a value-only ``amin`` on the
+CPU. Everything runs without gradient; :func:`ltsgns_pyro.likelihood.chamfer_distance` recomputes the
+distances at these indices with gradient.
 """
 
 from __future__ import annotations
@@ -25,6 +29,33 @@ def _row_map(shape: torch.Size, lead: torch.Size) -> torch.Tensor:
     return rows.expand(lead).reshape(-1)
 
 
+INNER_GROUP = 32  # entries per group of the two-level arg-min over the contiguous (predicted-point) axis
+
+
+def _argmin_inner(v: torch.Tensor, group: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Minimum and first arg-minimum over the last axis of ``v [m, K, W]`` (``W`` a multiple of ``group``;
+    padding entries +inf): group minima, the first group holding the minimum, the first index inside it."""
+    m, K, W = v.shape
+    if group == 1:
+        return v.min(-1)
+    vv = v.view(m, K, W // group, group)
+    g = vv.amin(-1).argmin(-1, keepdim=True)  # [m, K, 1]
+    val, r = torch.gather(vv, 2, g.unsqueeze(-1).expand(m, K, 1, group)).squeeze(2).min(-1)
+    return val, g.squeeze(-1) * group + r
+
+
+def _argmin_outer(v: torch.Tensor, group: int) -> torch.Tensor:
+    """First arg-minimum over axis 1 of ``v [m, H, K]`` (``H`` a multiple of ``group``; padding rows +inf), by
+    groups of consecutive rows like :func:`_argmin_inner` -> ``[m, K]``."""
+    m, H, K = v.shape
+    if group == 1:
+        return v.argmin(1)
+    vv = v.view(m, H // group, group, K)
+    g = vv.amin(2).argmin(1, keepdim=True)  # [m, 1, K]
+    r = torch.gather(vv, 1, g.unsqueeze(2).expand(m, 1, group, K)).squeeze(1).argmin(1)
+    return g.squeeze(1) * group + r
+
+
 def nearest_both_ways(
     pred: torch.Tensor,
     cloud: torch.Tensor,
@@ -41,39 +72,51 @@ def nearest_both_ways(
     Returns:
         ``idx_pc [*lead, P1]``: the nearest real cloud point of every predicted point (0 for a cloud without a
         real point) and ``idx_cp [*lead, P2]``: the nearest predicted point of every cloud point (padded cloud
-        points included), ``lead`` the broadcast leading shape; the first index on exact ties, like ``min``;
-        and ``d2_cp [*lead, P2]``, the squared distance of every cloud point to its nearest predicted point.
+        points included), ``lead`` the broadcast leading shape; the first index on exact ties, like ``min``
+        (on the CPU); and ``d2_cp [*lead, P2]``, the squared distance of every cloud point to its nearest
+        predicted point.
     """
     lead = torch.broadcast_shapes(pred.shape[:-2], cloud.shape[:-2])
     P1, D = pred.shape[-2:]
     P2 = cloud.shape[-2]
     n = math.prod(lead)
-    idx_pc = torch.zeros(n, P1, dtype=torch.long, device=pred.device)
-    idx_cp = torch.zeros(n, P2, dtype=torch.long, device=pred.device)
-    d2_cp = torch.zeros(n, P2, dtype=pred.dtype, device=pred.device)
+    dev = pred.device
+    idx_pc = torch.zeros(n, P1, dtype=torch.long, device=dev)
+    idx_cp = torch.zeros(n, P2, dtype=torch.long, device=dev)
+    d2_cp = torch.zeros(n, P2, dtype=pred.dtype, device=dev)
     if n == 0 or P1 == 0 or P2 == 0:
         return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)
     with torch.no_grad():
         # coordinate planes [D, rows, P]: each block reads contiguous rows of one coordinate
         pp = pred.detach().reshape(-1, P1, D).permute(2, 0, 1).contiguous()
         cc = cloud.detach().reshape(-1, P2, D).to(pp.dtype).permute(2, 0, 1).contiguous()
-        rows_p = _row_map(pred.shape[:-2], lead).to(pred.device)
-        rows_c = _row_map(cloud.shape[:-2], lead).to(pred.device)
+        rows_p = _row_map(pred.shape[:-2], lead).to(dev)
+        rows_c = _row_map(cloud.shape[:-2], lead).to(dev)
         real = None
         if mask is not None:
             real = mask.to(torch.bool).expand(*cloud.shape[:-1]).reshape(-1, P2)
-        step = max(1, (block_elements or BLOCK_ELEMENTS) // (P1 * P2))
+        # blocks [rows, P2 (padded to H), P1 (padded to W)]: cloud points along rows, predicted points contiguous
+        g_in = INNER_GROUP if P1 >= 2 * INNER_GROUP else 1
+        g_out = math.isqrt(P2) if P2 >= 2 * INNER_GROUP else 1
+        W, H = g_in * -(-P1 // g_in), g_out * -(-P2 // g_out)
+        step = max(1, min(n, (block_elements or BLOCK_ELEMENTS) // (H * W)))
+        buf = torch.full((step, H, W), torch.inf, dtype=pp.dtype, device=dev)  # the padding stays +inf
+        tmp = torch.empty(step, P2, P1, dtype=pp.dtype, device=dev)
         for i in range(0, n, step):
             rp, rc = rows_p[i : i + step], rows_c[i : i + step]
-            d2 = None
+            m = rp.numel()
+            block = buf[:m]
+            d2, t = block[:, :P2, :P1], tmp[:m]
             for k in range(D):
-                diff = pp[k, rp].unsqueeze(-1) - cc[k, rc].unsqueeze(-2)  # [rows, P1, P2]
-                diff.square_()
-                d2 = diff if d2 is None else d2.add_(diff)
-            d2_cp[i : i + step], idx_cp[i : i + step] = d2.min(-2)
+                torch.sub(cc[k, rc].unsqueeze(-1), pp[k, rp].unsqueeze(-2), out=d2 if k == 0 else t)
+                if k == 0:
+                    d2.square_()
+                else:
+                    d2.add_(t.square_())
+            d2_cp[i : i + m], idx_cp[i : i + m] = _argmin_inner(block[:, :P2], g_in)
             if real is not None:
-                d2.masked_fill_(~real[rc].unsqueeze(-2), torch.inf)
-            idx_pc[i : i + step] = d2.min(-1).indices
+                d2.masked_fill_(~real[rc].unsqueeze(-1), torch.inf)
+            idx_pc[i : i + m] = _argmin_outer(block, g_out)[:, :P1]
         if real is not None:
             idx_pc.masked_fill_(~real.any(-1)[rows_c].unsqueeze(-1), 0)
     return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)

@@ -1,0 +1,106 @@
+"""The dense two-way search of ``ltsgns_pyro.nearest`` (SPEC §5, Chamfer) at sizes where its two-level arg-minima
+run (``P1, P2 ≥ 64``, not multiples of the group sizes): exactly the brute-force minima and ``min``'s first index
+on ties, for wide and clustered samples, exact ties, masked/padded clouds, NaN samples, float32 and float64,
+one block or many; and the sampled search (which falls back to it for wide samples) on the same scenes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import ltsgns_pyro.nearest as nearest
+
+
+def brute(pred, cloud, mask):
+    """Brute-force ``[..., P1, P2]`` squared distances, the masked one, and ``min`` both ways."""
+    d2 = (pred.unsqueeze(-2) - cloud.unsqueeze(-3)).square().sum(-1)
+    masked = d2 if mask is None else torch.where(mask.unsqueeze(-2), d2, torch.inf)
+    return d2, masked
+
+
+def scene(kind: str, dtype, dim=3, S=3, L=4, P1=101, P2=150, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    base = torch.randn(L, P1, dim, generator=g, dtype=torch.float64)
+    if kind == "wide":  # prior-like: every sample its own shape, far from the cloud
+        pred = 2.0 * torch.randn(S, L, P1, dim, generator=g, dtype=torch.float64) + 1.5
+    else:
+        pred = base + 0.01 * torch.randn(S, L, P1, dim, generator=g, dtype=torch.float64)
+    cloud = base[:, torch.randint(0, P1, (P2,), generator=g)] + 0.05 * torch.randn(L, P2, dim, generator=g,
+                                                                                    dtype=torch.float64)
+    if kind == "clustered":  # a few tight clusters: many near-equal distances
+        centres = torch.randn(4, dim, generator=g, dtype=torch.float64)
+        pick = torch.randint(0, 4, (L, P2), generator=g)
+        cloud = centres[pick] + 1e-3 * torch.randn(L, P2, dim, generator=g, dtype=torch.float64)
+    if kind == "tied":  # integer grid points and repeated points: exact ties in both directions
+        pred = torch.round(pred * 2) / 2
+        cloud = torch.round(cloud * 2) / 2
+        pred[..., 1::3, :] = pred[..., 0:1, :]
+        cloud[:, 5:40] = cloud[:, 4:5]
+    return pred.to(dtype), cloud.to(dtype)
+
+
+def check_dense(pred, cloud, mask, block=None):
+    i_pc, i_cp, d2_cp = nearest.nearest_both_ways(pred, cloud, mask, block_elements=block)
+    d2, masked = brute(pred, cloud, mask)
+    has = (torch.ones(cloud.shape[:-1], dtype=torch.bool) if mask is None else mask).any(-1).expand(i_pc.shape[:-1])
+    want_pc = masked.min(-1)
+    assert torch.equal(i_pc[has], want_pc.indices[has])  # first index on ties, like min
+    assert (i_pc[~has] == 0).all()
+    want_cp = d2.min(-2)
+    assert torch.equal(i_cp, want_cp.indices)
+    assert torch.equal(d2_cp, want_cp.values)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("kind", ["wide", "near", "clustered", "tied"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_dense_two_level_equals_brute_force_min(dtype, kind, masked):
+    pred, cloud = scene(kind, dtype, seed=len(kind) + masked)
+    mask = None
+    if masked:
+        mask = torch.rand(cloud.shape[:-1], generator=torch.Generator().manual_seed(1)) > 0.3
+        mask[1] = False  # a cloud without real points: index 0
+        mask[2, :100] = False  # the first groups of a cloud all padding
+        cloud = torch.where(mask.unsqueeze(-1), cloud, 1e3)
+    for block in (None, 1, 10**6):  # default, one (sample, frame) row per block, everything in one block
+        check_dense(pred, cloud, mask, block)
+
+
+@pytest.mark.parametrize("P1,P2,dim", [(64, 64, 2), (65, 200, 2), (300, 97, 3), (10, 500, 3), (130, 20, 3)])
+def test_dense_group_padding_at_odd_sizes(P1, P2, dim):
+    """Sizes just at and past the group thresholds, one side small: the +inf padding never wins."""
+    pred, cloud = scene("near", torch.float32, dim, S=2, L=3, P1=P1, P2=P2, seed=P1 + P2)
+    check_dense(pred, cloud, None)
+    check_dense(pred[:1], cloud, None, block=1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_dense_rows_with_nan_samples_leave_the_other_rows_exact(dtype):
+    pred, cloud = scene("wide", dtype, S=4, L=3)
+    pred[1, 2, 7] = float("nan")
+    pred[3, 0, :] = float("nan")
+    i_pc, i_cp, d2_cp = nearest.nearest_both_ways(pred, cloud)
+    d2, _ = brute(pred, cloud, None)
+    ok = torch.isfinite(pred).all(-1).all(-1)  # [S, L] rows without a NaN
+    assert not ok.all()
+    assert torch.equal(i_pc[ok], d2.min(-1).indices[ok])
+    assert torch.equal(i_cp[ok], d2.min(-2).indices[ok])
+    assert torch.equal(d2_cp[ok], d2.amin(-2)[ok])
+    assert torch.isnan(d2_cp[~ok]).all()  # a NaN point is every cloud point's "nearest": the Chamfer is NaN
+    assert ((i_pc >= 0) & (i_pc < cloud.shape[-2])).all()
+
+
+@pytest.mark.parametrize("kind", ["wide", "clustered", "tied"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sampled_search_at_two_level_sizes_equals_brute_force(kind, dtype):
+    """Wide samples go to the dense search; clustered and tied ones to the candidates: brute-force minima."""
+    pred, cloud = scene(kind, dtype, S=5, L=3, P1=90, P2=130, seed=7)
+    mask = torch.rand(cloud.shape[:-1], generator=torch.Generator().manual_seed(2)) > 0.2
+    cloud = torch.where(mask.unsqueeze(-1), cloud, -1e3)
+    i_pc, i_cp, d2_cp = nearest.nearest_both_ways_sampled(pred, cloud, mask)
+    d2, masked = brute(pred, cloud, mask)
+    got = torch.gather(masked, -1, i_pc.unsqueeze(-1)).squeeze(-1)
+    assert torch.equal(got, masked.amin(-1))
+    real = mask.expand(d2_cp.shape)
+    assert torch.equal(d2_cp[real], d2.amin(-2)[real])
+    assert torch.equal(torch.gather(d2, -2, i_cp.unsqueeze(-2)).squeeze(-2)[real], d2.amin(-2)[real])
