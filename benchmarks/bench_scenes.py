@@ -33,15 +33,18 @@ from ltsgns_pyro.families import family
 from ltsgns_pyro.scenes import Simulator, build_plate_scene
 from ltsgns_pyro.scenes.plate import PLATE_STEPS
 from ltsgns_pyro.scenes.tissue import SETTLE_ITERATIONS, TISSUE_STEPS, build_tissue_scene
+from ltsgns_pyro.scenes.tissue import _settled as tissue_settled
 
 TISSUE_SEEDS_QUICK = (1, 2, 4)  # ν = 0, −0.9, 0.49
 
 
 def time_generator(task: str, seeds) -> tuple[np.ndarray, np.ndarray]:
-    """Wall and CPU seconds of the task's generator per seed."""
+    """Wall and CPU seconds of the task's generator per seed, each from scratch (the tissue's settled-state
+    cache emptied first: a data set reuses it for ~90 % of its trajectories, so this is the conservative cost)."""
     gen = family(task).generator
     wall, cpu = [], []
     for s in seeds:
+        tissue_settled.clear()
         t0, c0 = time.perf_counter(), time.process_time()
         gen(s)
         wall.append(time.perf_counter() - t0)

@@ -40,6 +40,7 @@ from ltsgns_pyro import likelihood  # noqa: E402
 from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
 from ltsgns_pyro.graph import AnchorGraphBuilder  # noqa: E402
 from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
+from ltsgns_pyro.scenes.tissue import _settled as tissue_settled  # noqa: E402
 from ltsgns_pyro.tasks import TaskSet  # noqa: E402
 from ltsgns_pyro.train import preset  # noqa: E402
 from ltsgns_pyro.train.components import build_model, semtrux_config  # noqa: E402
@@ -171,6 +172,7 @@ def bench_fem(quick: bool) -> tuple[float, float]:
     out = []
     with threadpool_limits(limits=1, user_api="blas"):
         generate_tissue(11, num_steps=2)  # warm-up
+        tissue_settled.clear()  # time the whole trajectory, its settle included (the warm-up cached it)
         fem_w, fem_c = _timed(lambda: out.append(generate_tissue(11)))
         second = out[0] if quick else generate_tissue(12)  # the task set's normalisation needs two trajectories
     ts = tasks_of([out[0], second], "tissue")

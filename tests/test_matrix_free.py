@@ -275,6 +275,32 @@ def test_cholmod_factor_solves_every_matrix_on_its_pattern_and_refuses_an_indefi
     solver = StepSolver(rtol=1e-10, direct_max_dofs=0)
     solver.node_coords = np.repeat(np.arange(a.shape[0] // 3, dtype=np.float64)[:, None], 3, axis=1)
     assert solver._factor_cholmod(a) and not solver._factor_cholmod(indefinite)  # False: SuperLU factorises
+    assert solver.cholmod_fallbacks == 1  # counted, not silent
+
+
+@pytest.mark.parametrize("mode", [0, 1])
+def test_cholmod_refuses_an_indefinite_matrix_whatever_the_process_wide_options(mode):
+    """CHOLMOD's options are global; a simplicial ``L D Lᵀ`` (supernodal 0 / 1) would factor an indefinite
+    matrix without error. :class:`CholmodReuse` forces the supernodal ``L Lᵀ`` and restores the caller's
+    setting; non-finite entries are refused too."""
+    from cvxopt import cholmod
+
+    a, _ = spd_system(0)
+    indefinite = (a - 2.0 * sp.identity(a.shape[0]) * a.diagonal().max()).tocsc()
+    old = dict(cholmod.options)
+    cholmod.options["supernodal"] = mode
+    try:
+        chol = CholmodReuse(a, np.arange(a.shape[0]))
+        with pytest.raises(ArithmeticError):
+            chol.factorize(indefinite)
+        bad = a.copy()
+        bad.data[0] = np.nan
+        with pytest.raises(ArithmeticError):
+            chol.factorize(bad)
+        assert cholmod.options["supernodal"] == mode
+    finally:
+        cholmod.options.clear()
+        cholmod.options.update(old)
 
 
 def rotated_slab_operator(seed: int) -> tuple[int, RotatedStiffness]:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -178,6 +180,14 @@ def test_tissue_settled_state_is_cached_and_bit_identical(monkeypatch):
     np.testing.assert_array_equal(first.mesh_pos, ref[:, MID_LAYER * per:(MID_LAYER + 1) * per])
     other = generate_tissue(seed, nu=0.2, num_steps=2)  # same column, another material
     assert len(settles) == 2 and not np.array_equal(other.mesh_pos[0], first.mesh_pos[0])
+    col = params["gripper_column"]
+    other_seed = next(s for s in range(6, 200) if build_tissue_scene(s)[1]["gripper_column"] != col
+                      and build_tissue_scene(s)[0].poisson_ratio == scene.poisson_ratio)
+    generate_tissue(other_seed, num_steps=2)  # same material, another gripped column: settles anew
+    assert len(settles) == 3
+    heavier = dataclasses.replace(scene, density=2 * scene.density)  # same column and material, another density
+    tissue_module.settled_simulator(heavier, col)
+    assert len(settles) == 4
 
 
 def test_tissue_youngs_modulus_interpolation():

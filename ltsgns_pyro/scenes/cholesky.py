@@ -13,10 +13,40 @@ float64 the fresh factor is exact, so CG needs fewer iterations after a refactor
 
 from __future__ import annotations
 
-import cvxopt
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
-from cvxopt import cholmod
+
+
+def _cvxopt() -> tuple[Any, Any]:
+    """``cvxopt`` and its ``cholmod``, imported on first use (only tissue generation needs them: reading data,
+    training and evaluation must not), with an error that says what needs it."""
+    try:
+        import cvxopt
+        from cvxopt import cholmod
+    except ImportError as exc:  # pragma: no cover - cvxopt is a declared dependency
+        raise ImportError("tissue generation (generator version 6) needs cvxopt for its CHOLMOD preconditioner: "
+                          "pip install 'cvxopt>=1.3'") from exc
+    return cvxopt, cholmod
+
+
+@contextmanager
+def _supernodal_llt(cholmod: Any) -> Iterator[None]:
+    """CHOLMOD's options are process-wide: force the supernodal ``L Lᵀ`` factor (``supernodal = 2``), which
+    raises ``ArithmeticError`` on a matrix that is not positive definite (a simplicial ``L D Lᵀ`` would factor an
+    indefinite one silently), and restore the caller's setting afterwards."""
+    old = cholmod.options.get("supernodal")
+    cholmod.options["supernodal"] = 2
+    try:
+        yield
+    finally:
+        if old is None:
+            del cholmod.options["supernodal"]
+        else:
+            cholmod.options["supernodal"] = old
 
 
 class CholmodReuse:
@@ -29,6 +59,8 @@ class CholmodReuse:
     """
 
     def __init__(self, a: sp.csc_matrix, order: np.ndarray) -> None:
+        cvxopt, self._cholmod = _cvxopt()
+        self._matrix = cvxopt.matrix
         n = a.shape[0]
         self.indptr, self.indices = a.indptr.copy(), a.indices.copy()
         tmpl = sp.csc_matrix((np.arange(1, a.nnz + 1, dtype=np.float64), a.indices, a.indptr), shape=a.shape)
@@ -40,7 +72,8 @@ class CholmodReuse:
         # triplets in column-major order with sorted rows: cvxopt keeps its values in this order
         self._m = cvxopt.spmatrix(cvxopt.matrix(a.data[self.idx].astype(np.float64)), cvxopt.matrix(rows),
                                   cvxopt.matrix(cols), (n, n))
-        self._f = cholmod.symbolic(self._m, p=cvxopt.matrix(np.asarray(order, dtype=np.int64)))
+        with _supernodal_llt(self._cholmod):
+            self._f = self._cholmod.symbolic(self._m, p=cvxopt.matrix(np.asarray(order, dtype=np.int64)))
         self.factored = False
 
     def matches(self, a: sp.csc_matrix) -> bool:
@@ -49,12 +82,16 @@ class CholmodReuse:
     def factorize(self, a: sp.csc_matrix) -> None:
         """Numeric factorisation of ``a`` (same pattern), in place of the previous one."""
         self.factored = False
-        self._m.V = cvxopt.matrix(a.data[self.idx].astype(np.float64))
-        cholmod.numeric(self._m, self._f)
+        values = a.data[self.idx].astype(np.float64)
+        if not np.isfinite(values).all():
+            raise ArithmeticError("step matrix has non-finite entries")
+        self._m.V = self._matrix(values)
+        with _supernodal_llt(self._cholmod):
+            self._cholmod.numeric(self._m, self._f)
         self.factored = True
 
     def solve(self, r: np.ndarray) -> np.ndarray:
         """``A⁻¹ r`` with the latest factor (``r [n]``, float64)."""
-        b = cvxopt.matrix(np.ascontiguousarray(r, dtype=np.float64))
-        cholmod.solve(self._f, b)
+        b = self._matrix(np.ascontiguousarray(r, dtype=np.float64))
+        self._cholmod.solve(self._f, b)
         return np.asarray(b).reshape(-1)

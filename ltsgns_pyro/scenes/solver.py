@@ -140,10 +140,12 @@ class StepSolver:
         self._rot: np.ndarray | None = None
         self.factorizations = 0
         self.cg_iterations = 0
+        self.cholmod_fallbacks = 0  # matrices CHOLMOD refused (not positive definite), factorised by SuperLU
 
     def _factor(self, a: sp.csc_matrix | LazyMatrix, key: float, rot: np.ndarray | None = None):
-        """Cache a single-precision factorisation of ``a`` as the preconditioner (1.5× faster than float64;
-        CG in float64 still converges to ``rtol``)."""
+        """Cache a factorisation of ``a`` as the preconditioner: CHOLMOD's float64 Cholesky factor where it
+        applies (:meth:`_factor_cholmod`), else SuperLU's single-precision LU (1.5× faster than float64; CG in
+        float64 still converges to ``rtol``)."""
         m = assembled(a)
         if self._factor_cholmod(m):
             self._lu, self._perm, self._key, self._rot, self._stale = self._chol, None, key, rot, False
@@ -179,6 +181,7 @@ class StepSolver:
         try:
             self._chol.factorize(m)
         except ArithmeticError:
+            self.cholmod_fallbacks += 1  # not positive definite: SuperLU instead (counted, never silent)
             return False
         return True
 

@@ -31,6 +31,7 @@ Design (documented choices where SPEC §1 leaves room):
 
 from __future__ import annotations
 
+import hashlib
 from collections import OrderedDict
 
 import numpy as np
@@ -114,12 +115,27 @@ def tissue_prescribed_for_seed(seed: int) -> np.ndarray:
     return tissue_prescribed(build_tissue_scene(seed)[0])
 
 
+def _settle_key(scene: Scene, gripper_column: int) -> tuple:
+    """What the settled frame 0 depends on: mesh, boundary sets, material, density, every effect's parameters
+    except the gripper's velocity (the settle holds the gripper at rest), the solver's defaults and
+    ``SETTLE_ITERATIONS`` — so a scene that differs in any of them settles afresh."""
+    h = hashlib.sha1()
+    for arr in (scene.nodes, scene.cells, *(scene.boundary[k] for k in sorted(scene.boundary))):
+        a = np.ascontiguousarray(arr)
+        h.update(repr((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    effects = tuple((e.name, repr(sorted((k, v) for k, v in e.params.items() if k != "velocity")))
+                    for e in scene.effects)
+    return (int(gripper_column), float(scene.poisson_ratio), float(scene.youngs_modulus), float(scene.density),
+            tuple(sorted(scene.boundary)), effects, h.hexdigest(), SETTLE_ITERATIONS)
+
+
 def settled_simulator(scene: Scene, gripper_column: int) -> Simulator:
     """A :class:`Simulator` of ``scene`` (built by :func:`build_tissue_scene`) at its quasi-static frame 0
     (``settle``), the settled positions taken from the process's cache when a scene with the same gripped
     column and material was settled before (SPEC §1, Tissue Manipulation; see the module docstring)."""
     sim = Simulator(scene)
-    key = (int(gripper_column), float(scene.poisson_ratio), float(scene.youngs_modulus), SETTLE_ITERATIONS)
+    key = _settle_key(scene, gripper_column)
     x = _settled.get(key)
     if x is None:
         sim.settle(SETTLE_ITERATIONS)
@@ -127,7 +143,7 @@ def settled_simulator(scene: Scene, gripper_column: int) -> Simulator:
         while len(_settled) > SETTLE_CACHE_SIZE:
             _settled.popitem(last=False)
     else:
-        _settled.move_to_end(key)
+        _settled.move_to_end(key)  # one thread per process (generation forks workers); not thread-safe
         sim.x[:] = x  # settle leaves v = 0 and t = 0
     return sim
 
