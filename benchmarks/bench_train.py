@@ -8,9 +8,11 @@ Measured side by side in one run, on simulated trajectories and the paper-sized 
    one on the same batches.
 2. Test-time inference per task for 1 / 10 / 100 SEMTRUX iterations (plate, C = 10, mesh context).
 3. One target evaluation (log p̃ and ∇_z for K·N_c = 120 samples per task) with point-cloud context against
-   mesh context at the same C = 10 (plate), interleaved rounds, with the Chamfer of ``likelihood.py``
-   (``ltsgns_pyro.nearest``) with z from the prior and with posterior-like z (concentrated, spread 0.01)
-   and, without ``--quick``, the dense reference formula; a line ``pointcloud_target_s=.. mesh_target_s=..
+   mesh context at the same C (plate C = 10; without ``--quick`` also C = 1 and 30; tissue C = 10),
+   interleaved rounds, with the Chamfer of ``likelihood.py`` (``ltsgns_pyro.nearest``: on the CPU the
+   compiled search) with z from the prior and with posterior-like z (concentrated, spread 0.01), beside the
+   torch searches (the previous code: sample-mean candidates, blocked dense) and, without ``--quick``, the
+   dense reference formula; a line per case ``TASK_CC: pointcloud_target_s=.. mesh_target_s=..
    pointcloud_over_mesh=.. pointcloud_posterior_over_mesh=..``.
 4. A learned full tissue trajectory against the FEM simulator for the same trajectory, single thread both,
    each after a warm-up: prediction alone (anchor graph + encoder + decoder + ProDMP), and prediction + 100
@@ -36,7 +38,7 @@ import torch  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
 from inference import CallableTarget  # noqa: E402
-from ltsgns_pyro import likelihood  # noqa: E402
+from ltsgns_pyro import likelihood, nearest  # noqa: E402
 from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
 from ltsgns_pyro.graph import AnchorGraphBuilder  # noqa: E402
 from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
@@ -110,11 +112,11 @@ def _timed(fn) -> tuple[float, float]:
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> float:
+def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool, task: str = "plate", C: int = 10) -> float:
     """One target evaluation (log p̃ and ∇_z) with mesh and point-cloud context, interleaved; CPU-time ratio."""
-    cfg = preset("plate-paper")
-    mesh = tasks_of(trajs, "plate", "mesh")
-    pc = tasks_of(trajs, "plate", "pointcloud")
+    cfg = preset(f"{task}-paper")
+    mesh = tasks_of(trajs, task, "mesh")
+    pc = tasks_of(trajs, task, "pointcloud")
     torch.manual_seed(0)
     model = build_model(mesh, cfg)
     for p in model.parameters():
@@ -124,39 +126,47 @@ def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool) -> float:
     z = torch.randn(S, num_tasks, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     # posterior-like samples: z concentrated around one point (the sample-mean candidate search certifies them)
     z_post = z[:1] + 0.01 * torch.randn(z.shape, dtype=z.dtype, generator=torch.Generator().manual_seed(1))
-    variants = {"mesh": (mesh, None, z), "pointcloud": (pc, None, z), "pointcloud_post": (pc, None, z_post)}
+    variants = {"mesh": (mesh, None, z), "pointcloud": (pc, None, z), "pointcloud_post": (pc, None, z_post),
+                "torch": (pc, "torch", z), "torch_post": (pc, "torch", z_post)}
     if dense:
         variants["dense"] = (pc, dense_chamfer, z)
-    targets = {name: CallableTarget(model.target(next(ts.test_batches(10, batch_size=num_tasks)), 0.01))
+    targets = {name: CallableTarget(model.target(next(ts.test_batches(C, batch_size=num_tasks)), 0.01))
                for name, (ts, _, _) in variants.items()}
     glob = likelihood.chamfer_log_factor.__globals__
     real = glob["chamfer_distance"]
+    applies = [(g_, g_["compiled_applies"]) for g_ in (glob, nearest.nearest_both_ways.__globals__)]
     wall: dict[str, list[float]] = {name: [] for name in variants}
     cpu: dict[str, list[float]] = {name: [] for name in variants}
     try:
         for rep in range(repeats + 1):  # round 0 warms up; rounds alternate the variants
             for name, (_, chamfer, zz) in variants.items():
-                glob["chamfer_distance"] = chamfer or real
+                glob["chamfer_distance"] = real if chamfer in (None, "torch") else chamfer
+                for g_, fn in applies:  # "torch": the torch searches (sample-mean candidates, blocked dense)
+                    g_["compiled_applies"] = (lambda _p: False) if chamfer == "torch" else fn
                 w, c = _timed(lambda: targets[name].log_density_and_grad(zz))  # noqa: B023
                 if rep:
                     wall[name].append(w)
                     cpu[name].append(c)
     finally:
         glob["chamfer_distance"] = real
+        for g_, fn in applies:
+            g_["compiled_applies"] = fn
     med = {name: statistics.median(v) for name, v in cpu.items()}
     medw = {name: statistics.median(v) for name, v in wall.items()}
     msg = (
-        f"one target evaluation (log p and grad), plate, C = 10, {num_tasks} tasks x {S} samples, median of "
+        f"one target evaluation (log p and grad), {task}, C = {C}, {num_tasks} tasks x {S} samples, median of "
         f"{repeats} interleaved rounds, CPU s (wall s): mesh {med['mesh']:.3f} ({medw['mesh']:.3f}), point cloud "
         f"{med['pointcloud']:.3f} ({medw['pointcloud']:.3f}); point cloud / mesh {med['pointcloud'] / med['mesh']:.2f} "
         f"(wall {medw['pointcloud'] / medw['mesh']:.2f}); point cloud with posterior-like z (spread 0.01) "
-        f"{med['pointcloud_post']:.3f} (/ mesh {med['pointcloud_post'] / med['mesh']:.2f})"
+        f"{med['pointcloud_post']:.3f} (/ mesh {med['pointcloud_post'] / med['mesh']:.2f}); with the torch searches "
+        f"(the previous code) {med['torch']:.3f} / {med['torch_post']:.3f} (/ mesh {med['torch'] / med['mesh']:.2f} / "
+        f"{med['torch_post'] / med['mesh']:.2f})"
     )
     if dense:
         msg += f", dense reference Chamfer {med['dense']:.3f} (/ mesh {med['dense'] / med['mesh']:.2f})"
     print(msg)
     ratio = med["pointcloud"] / med["mesh"]
-    print(f"pointcloud_target_s={med['pointcloud']:.4f} mesh_target_s={med['mesh']:.4f} "
+    print(f"{task}_C{C}: pointcloud_target_s={med['pointcloud']:.4f} mesh_target_s={med['mesh']:.4f} "
           f"pointcloud_over_mesh={ratio:.2f} pointcloud_posterior_over_mesh={med['pointcloud_post'] / med['mesh']:.2f}")
     return ratio
 
@@ -222,7 +232,11 @@ def main() -> None:
     infer100 = inf[100] if 100 in inf else 10 * inf[10]
     if args.quick:
         print(f"infer100 estimated as 10 x the 10-iteration time: {infer100:.3f} s/task")
-    bench_pointcloud(trajs, 2 if args.quick else 8, 3 if args.quick else 5, dense=not args.quick)
+    for C in (10,) if args.quick else (1, 10, 30):
+        bench_pointcloud(trajs, 2 if args.quick else 8, 3 if args.quick else 5, dense=not args.quick, C=C)
+    with threadpool_limits(limits=1, user_api="blas"):
+        tissue = [generate_tissue(s) for s in (11, 12)]
+    bench_pointcloud(tissue, 2, 3 if args.quick else 5, dense=False, task="tissue", C=10)
     lv, lvi = bench_fem(args.quick)
     print(f"machine: {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}, load {os.getloadavg()[0]:.1f}")
     print(

@@ -12,7 +12,7 @@ import math
 
 import torch
 
-from ltsgns_pyro.nearest import nearest_both_ways, nearest_both_ways_sampled
+from ltsgns_pyro.nearest import compiled_applies, nearest_both_ways, nearest_both_ways_sampled
 
 
 def gaussian_log_likelihood(pred: torch.Tensor, target: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -31,10 +31,12 @@ def _gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 def _nearest(
     pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Both-way nearest indices: the sample-mean candidate search when ``pred`` is ``[S, *L, P1, D]`` with S > 1
-    samples sharing ``cloud [*L, P2, D]``, else the blocked dense search (``ltsgns_pyro.nearest``)."""
+    """Both-way nearest indices (``ltsgns_pyro.nearest``): the compiled exhaustive search on the CPU (it costs
+    less than the candidate search even for concentrated samples); elsewhere the sample-mean candidate search
+    when ``pred`` is ``[S, *L, P1, D]`` with S > 1 samples sharing ``cloud [*L, P2, D]``, else the blocked
+    dense search."""
     lead = cloud.shape[:-2]
-    if pred.dim() == cloud.dim() + 1 and pred.shape[0] > 1 and pred.shape[1:-2] == lead:
+    if not compiled_applies(pred) and pred.dim() == cloud.dim() + 1 and pred.shape[0] > 1 and pred.shape[1:-2] == lead:
         S, P1, D, P2 = pred.shape[0], pred.shape[-2], pred.shape[-1], cloud.shape[-2]
         m = None if mask is None else mask.expand(*lead, P2).reshape(-1, P2)
         out = nearest_both_ways_sampled(pred.reshape(S, -1, P1, D), cloud.reshape(-1, P2, D), m)

@@ -56,18 +56,29 @@ def _argmin_outer(v: torch.Tensor, group: int) -> torch.Tensor:
     return g.squeeze(1) * group + r
 
 
+def compiled_applies(pred: torch.Tensor) -> bool:
+    """Whether :mod:`ltsgns_pyro.nearest_kernel` can search for ``pred [..., P1, D]``: float32/float64 CPU
+    tensors with ``D > 0``."""
+    return pred.device.type == "cpu" and pred.dtype in (torch.float32, torch.float64) and pred.shape[-1] > 0
+
+
 def nearest_both_ways(
     pred: torch.Tensor,
     cloud: torch.Tensor,
     mask: torch.Tensor | None = None,
     block_elements: int | None = None,
+    backend: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Nearest-neighbour indices of ``pred [..., P1, D]`` against ``cloud [..., P2, D]`` (leading dims broadcast).
+
+    ``backend``: ``"compiled"`` (:mod:`ltsgns_pyro.nearest_kernel`, CPU float32/float64 only: one fused pass,
+    3–4× cheaper), ``"torch"`` (blocked distance matrices, any device) or ``"auto"`` (compiled where it applies).
+    Both give identical results.
 
     Args:
         pred: predicted points.
         cloud: observed points, real where ``mask [..., P2]`` (cloud's leading shape; default all real).
-        block_elements: distance entries per block of rows (default :data:`BLOCK_ELEMENTS`).
+        block_elements: distance entries per block of rows of the torch search (default :data:`BLOCK_ELEMENTS`).
 
     Returns:
         ``idx_pc [*lead, P1]``: the nearest real cloud point of every predicted point (0 for a cloud without a
@@ -76,6 +87,8 @@ def nearest_both_ways(
         (on the CPU); and ``d2_cp [*lead, P2]``, the squared distance of every cloud point to its nearest
         predicted point.
     """
+    if backend not in ("auto", "compiled", "torch"):
+        raise ValueError(f"backend: expected 'auto', 'compiled' or 'torch', got {backend!r}")
     lead = torch.broadcast_shapes(pred.shape[:-2], cloud.shape[:-2])
     P1, D = pred.shape[-2:]
     P2 = cloud.shape[-2]
@@ -85,6 +98,24 @@ def nearest_both_ways(
     idx_cp = torch.zeros(n, P2, dtype=torch.long, device=dev)
     d2_cp = torch.zeros(n, P2, dtype=pred.dtype, device=dev)
     if n == 0 or P1 == 0 or P2 == 0:
+        return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)
+    compiled = compiled_applies(pred)
+    if backend == "compiled" and not compiled:
+        raise ValueError(f"backend 'compiled': needs float32/float64 CPU tensors with D > 0, got {pred.dtype} on {dev}")
+    if compiled and backend != "torch":
+        from ltsgns_pyro.nearest_kernel import nearest_kernel
+
+        with torch.no_grad():
+            p = pred.detach().reshape(-1, P1, D).transpose(1, 2).contiguous()
+            c = cloud.detach().reshape(-1, P2, D).to(p.dtype).transpose(1, 2).contiguous()
+            if mask is None:
+                real = torch.ones(c.shape[0], P2, dtype=torch.bool)
+            else:
+                real = mask.to(torch.bool).expand(*cloud.shape[:-1]).reshape(-1, P2).contiguous()
+            rows_p = _row_map(pred.shape[:-2], lead).contiguous()
+            rows_c = _row_map(cloud.shape[:-2], lead).contiguous()
+            nearest_kernel(p.numpy(), c.numpy(), rows_p.numpy(), rows_c.numpy(), real.numpy(), idx_pc.numpy(),
+                           idx_cp.numpy(), d2_cp.numpy(), P2 > P1)  # inner loop over the longer axis
         return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)
     with torch.no_grad():
         # coordinate planes [D, rows, P]: each block reads contiguous rows of one coordinate

@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 _BELOW_MODELS = {
     "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "graph_store", "data", "viz", "families", "scenes",
-    "likelihood", "nearest", "seeding",
+    "likelihood", "nearest", "nearest_kernel", "seeding",
 }
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
@@ -20,7 +20,8 @@ ALLOWED = {
     "data": {"families", "scenes", "seeding"},
     "viz": set(),
     "nn": set(),
-    "nearest": set(),
+    "nearest_kernel": set(),
+    "nearest": {"nearest_kernel"},
     "likelihood": {"nearest"},
     "graph": {"families", "scenes"},
     "tasks": {"graph", "data", "families", "scenes", "seeding"},

@@ -39,8 +39,8 @@ def scene(kind: str, dtype, dim=3, S=3, L=4, P1=101, P2=150, seed=0):
     return pred.to(dtype), cloud.to(dtype)
 
 
-def check_dense(pred, cloud, mask, block=None):
-    i_pc, i_cp, d2_cp = nearest.nearest_both_ways(pred, cloud, mask, block_elements=block)
+def check_dense(pred, cloud, mask, block=None, backend="torch"):
+    i_pc, i_cp, d2_cp = nearest.nearest_both_ways(pred, cloud, mask, block_elements=block, backend=backend)
     d2, masked = brute(pred, cloud, mask)
     has = (torch.ones(cloud.shape[:-1], dtype=torch.bool) if mask is None else mask).any(-1).expand(i_pc.shape[:-1])
     want_pc = masked.min(-1)
@@ -51,10 +51,14 @@ def check_dense(pred, cloud, mask, block=None):
     assert torch.equal(d2_cp, want_cp.values)
 
 
+BACKENDS = ["torch", "compiled"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("kind", ["wide", "near", "clustered", "tied"])
 @pytest.mark.parametrize("masked", [False, True])
-def test_dense_two_level_equals_brute_force_min(dtype, kind, masked):
+def test_dense_two_level_equals_brute_force_min(dtype, kind, masked, backend):
     pred, cloud = scene(kind, dtype, seed=len(kind) + masked)
     mask = None
     if masked:
@@ -63,30 +67,62 @@ def test_dense_two_level_equals_brute_force_min(dtype, kind, masked):
         mask[2, :100] = False  # the first groups of a cloud all padding
         cloud = torch.where(mask.unsqueeze(-1), cloud, 1e3)
     for block in (None, 1, 10**6):  # default, one (sample, frame) row per block, everything in one block
-        check_dense(pred, cloud, mask, block)
+        check_dense(pred, cloud, mask, block, backend)
+    m40 = None if mask is None else mask[..., :40]
+    check_dense(pred, cloud[..., :40, :], m40, None, backend)  # fewer cloud than predicted points: other loop order
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("P1,P2,dim", [(64, 64, 2), (65, 200, 2), (300, 97, 3), (10, 500, 3), (130, 20, 3)])
-def test_dense_group_padding_at_odd_sizes(P1, P2, dim):
+def test_dense_group_padding_at_odd_sizes(P1, P2, dim, backend):
     """Sizes just at and past the group thresholds, one side small: the +inf padding never wins."""
     pred, cloud = scene("near", torch.float32, dim, S=2, L=3, P1=P1, P2=P2, seed=P1 + P2)
-    check_dense(pred, cloud, None)
-    check_dense(pred[:1], cloud, None, block=1)
+    check_dense(pred, cloud, None, backend=backend)
+    check_dense(pred[:1], cloud, None, block=1, backend=backend)
 
 
+@pytest.mark.parametrize("P1,P2", [(1, 1), (1, 9), (9, 1), (3, 5), (5, 3), (7, 8), (8, 7), (17, 33), (33, 17)])
+@pytest.mark.parametrize("dim", [1, 2, 3, 4])
+@pytest.mark.parametrize("masked", [False, True])
+def test_compiled_search_at_small_and_odd_sizes(P1, P2, dim, masked):
+    """The compiled loops' remainders (blocks of 4 points, 8 running minima), both loop orders (P1 < P2 and
+    P1 > P2), the unrolled D = 2, 3 and the generic D: ``min`` both ways, bit for bit."""
+    for kind in ("wide", "tied"):
+        pred, cloud = scene(kind, torch.float32, dim, S=2, L=2, P1=P1, P2=P2, seed=P1 * P2 + dim)
+        mask = None
+        if masked:
+            mask = torch.rand(cloud.shape[:-1], generator=torch.Generator().manual_seed(P1 + P2)) > 0.4
+            mask[0, 0] = False  # at least one padded point
+        check_dense(pred, cloud, mask, backend="compiled")
+
+
+def test_compiled_search_needs_cpu_floats():
+    pred, cloud = scene("near", torch.float32)
+    with pytest.raises(ValueError, match="backend"):
+        nearest.nearest_both_ways(pred, cloud, backend="gpu")
+    with pytest.raises(ValueError, match="compiled"):
+        nearest.nearest_both_ways(pred.half(), cloud.half(), backend="compiled")
+    assert not nearest.compiled_applies(pred.half()) and nearest.compiled_applies(pred.double())
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_dense_rows_with_nan_samples_leave_the_other_rows_exact(dtype):
+def test_dense_rows_with_nan_samples_leave_the_other_rows_exact(dtype, backend):
     pred, cloud = scene("wide", dtype, S=4, L=3)
     pred[1, 2, 7] = float("nan")
     pred[3, 0, :] = float("nan")
-    i_pc, i_cp, d2_cp = nearest.nearest_both_ways(pred, cloud)
+    pred[2, 1, 3, 0] = float("inf")  # an infinite coordinate: its distances are inf or NaN, handled like min
+    i_pc, i_cp, d2_cp = nearest.nearest_both_ways(pred, cloud, backend=backend)
     d2, _ = brute(pred, cloud, None)
     ok = torch.isfinite(pred).all(-1).all(-1)  # [S, L] rows without a NaN
     assert not ok.all()
+    nan_rows = torch.isnan(pred).any(-1).any(-1)
     assert torch.equal(i_pc[ok], d2.min(-1).indices[ok])
     assert torch.equal(i_cp[ok], d2.min(-2).indices[ok])
     assert torch.equal(d2_cp[ok], d2.amin(-2)[ok])
-    assert torch.isnan(d2_cp[~ok]).all()  # a NaN point is every cloud point's "nearest": the Chamfer is NaN
+    assert torch.isnan(d2_cp[nan_rows]).all()  # a NaN point is every cloud point's "nearest": the Chamfer is NaN
+    assert torch.equal(d2_cp[~ok & ~nan_rows], d2.amin(-2)[~ok & ~nan_rows])  # inf: min's answer
+    assert ((i_cp >= 0) & (i_cp < pred.shape[-2])).all()
     assert ((i_pc >= 0) & (i_pc < cloud.shape[-2])).all()
 
 
