@@ -47,10 +47,10 @@ def _nearest(
 def chamfer_distance(pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Two-way mean squared nearest-neighbour distance (SPEC §5).
 
-    The nearest neighbours are found exactly and without gradient (``ltsgns_pyro.nearest``: candidates around
-    the sample mean with a triangle-inequality certificate, or one blocked distance matrix for both
-    directions); the squared distances to them are then recomputed with gradient, which is exactly the
-    gradient of the ``min`` (away from ties).
+    The nearest neighbours are found exactly and without gradient (``ltsgns_pyro.nearest``: on the CPU one
+    compiled pass for both directions; elsewhere candidates around the sample mean with a triangle-inequality
+    certificate, or one blocked distance matrix for both directions); the squared distances to them are then
+    recomputed with gradient, which is exactly the gradient of the ``min`` (away from ties).
 
     Args:
         pred: ``[..., P1, D]`` predicted surface points.

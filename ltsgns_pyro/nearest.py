@@ -1,21 +1,32 @@
 """Exact nearest neighbours between predicted surface points and point clouds, both ways (SPEC §5, Chamfer).
 
 The Chamfer term needs, for every sample of z and every context frame, the nearest cloud point of each
-predicted surface point and the nearest predicted point of each cloud point. Both come from **one** squared
-distance matrix per (sample, frame), computed by direct differences coordinate by coordinate (the same
-arithmetic as ``(a - b).square().sum(-1)``; no ``|a|² + |b|² − 2a·b`` cancellation) in blocks of rows sized to
-stay in a core's cache, in the working dtype, into buffers allocated once per call (a fresh multi-MiB block per
-row costs page faults that outweigh the arithmetic); the clouds are shared by all samples (never copied per
-sample) and the ``[..., P1, P2]`` matrix of all samples is never materialised. The arg-minima come from
-two-level reductions (:func:`_argmin_inner`, :func:`_argmin_outer`: value-only minima over groups, then the
-index inside the winning group), because ``min`` with indices costs several times a value-only ``amin`` on the
-CPU. Everything runs without gradient; :func:`ltsgns_pyro.likelihood.chamfer_distance` recomputes the
-distances at these indices with gradient.
+predicted surface point and the nearest predicted point of each cloud point, by the squared distances
+computed by direct differences coordinate by coordinate (the arithmetic of ``(a - b).square().sum(-1)``, no
+``|a|² + |b|² − 2a·b`` cancellation; bit for bit for D ≤ 4 — torch sums a last axis of 5 or more pairwise, the
+searches in coordinate order) in the prediction's dtype (a cloud of another dtype is cast to it). Two searches,
+identical results (``min``'s answer both ways, first index on ties):
+
+* on the CPU, :mod:`ltsgns_pyro.nearest_kernel`: one compiled pass per frame, both directions from the same
+  rows of distances (single-threaded; ~4× cheaper than the torch search on one core);
+* elsewhere (or ``backend="torch"``): one squared distance matrix per (sample, frame) in blocks of rows sized to
+  stay in a core's cache, into buffers allocated once per call (a fresh multi-MiB block per row costs page
+  faults that outweigh the arithmetic); the clouds are shared by all samples (never copied per sample) and the
+  ``[..., P1, P2]`` matrix of all samples is never materialised. The arg-minima come from two-level reductions
+  (:func:`_argmin_inner`, :func:`_argmin_outer`: value-only minima over groups, then the index inside the
+  winning group), because ``min`` with indices costs several times a value-only ``amin`` on the CPU; and
+  :func:`nearest_both_ways_sampled`, candidates around the sample mean with a certificate, for concentrated
+  samples.
+
+Everything runs without gradient; :func:`ltsgns_pyro.likelihood.chamfer_distance` recomputes the distances at
+these indices with gradient.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -56,10 +67,22 @@ def _argmin_outer(v: torch.Tensor, group: int) -> torch.Tensor:
     return g.squeeze(1) * group + r
 
 
+@functools.cache
+def _compiled_kernel() -> Callable[..., None] | None:
+    """:func:`ltsgns_pyro.nearest_kernel.nearest_kernel`, or None where numba cannot be imported (then every
+    search is a torch search)."""
+    try:
+        from ltsgns_pyro.nearest_kernel import nearest_kernel
+    except ImportError:
+        return None
+    return nearest_kernel
+
+
 def compiled_applies(pred: torch.Tensor) -> bool:
     """Whether :mod:`ltsgns_pyro.nearest_kernel` can search for ``pred [..., P1, D]``: float32/float64 CPU
-    tensors with ``D > 0``."""
-    return pred.device.type == "cpu" and pred.dtype in (torch.float32, torch.float64) and pred.shape[-1] > 0
+    tensors with ``D > 0``, and numba importable."""
+    ok = pred.device.type == "cpu" and pred.dtype in (torch.float32, torch.float64) and pred.shape[-1] > 0
+    return ok and _compiled_kernel() is not None
 
 
 def nearest_both_ways(
@@ -101,10 +124,10 @@ def nearest_both_ways(
         return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)
     compiled = compiled_applies(pred)
     if backend == "compiled" and not compiled:
-        raise ValueError(f"backend 'compiled': needs float32/float64 CPU tensors with D > 0, got {pred.dtype} on {dev}")
+        raise ValueError(f"backend 'compiled': needs numba and float32/float64 CPU tensors with D > 0, got "
+                         f"{pred.dtype} on {dev}")
     if compiled and backend != "torch":
-        from ltsgns_pyro.nearest_kernel import nearest_kernel
-
+        nearest_kernel = _compiled_kernel()
         with torch.no_grad():
             p = pred.detach().reshape(-1, P1, D).transpose(1, 2).contiguous()
             c = cloud.detach().reshape(-1, P2, D).to(p.dtype).transpose(1, 2).contiguous()

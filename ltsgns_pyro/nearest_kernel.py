@@ -3,7 +3,7 @@
 One pass over every (cloud point, predicted point) pair of a frame, nothing stored but four rows of distances:
 rows of squared distances ``d̃ = fl(Σ_k (c_k − p_k)²)`` from four points of one set to all points of the other
 (the longer axis inner), computed coordinate by coordinate in the working dtype (the arithmetic of
-``(a − b).square().sum(-1)``, summed in coordinate order, no fused multiply-add); each row's minimum comes from
+``(a − b).square().sum(-1)`` for D ≤ 4: summed in coordinate order, no fused multiply-add); each row's minimum comes from
 eight interleaved running minima (one running minimum is one long dependency chain; the lanes are unrolled by
 hand, a lane array is 1.6× slower) and its first index from a scan; the other direction's minima are updated
 from the same rows. Exactly ``min``'s answer both ways, first index on ties. A frame with a NaN/Inf coordinate
@@ -15,10 +15,19 @@ whole distance matrix and reads it back for each arg-minimum, which costs ~4× t
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit as _njit
 
 
-@njit(cache=True, nogil=True)
+def njit(fn):  # noqa: ANN001, ANN201 - a decorator
+    """numba's ``njit(cache=True, nogil=True)``; where no cache location is writable (a read-only install
+    without a writable home), compiled afresh in each process instead of failing."""
+    try:
+        return _njit(cache=True, nogil=True)(fn)
+    except RuntimeError:
+        return _njit(nogil=True)(fn)
+
+
+@njit
 def _first_min(t: np.ndarray, n: int) -> tuple[float, int]:  # pragma: no cover - compiled
     """Smallest of ``t[:n]`` and its first index (eight interleaved running minima, then a scan)."""
     m0 = m1 = m2 = m3 = m4 = m5 = m6 = m7 = t[0]
@@ -57,7 +66,7 @@ def _first_min(t: np.ndarray, n: int) -> tuple[float, int]:  # pragma: no cover 
     return best, i
 
 
-@njit(cache=True, nogil=True)
+@njit
 def _finite(a: np.ndarray) -> bool:  # pragma: no cover - compiled
     for k in range(a.shape[0]):
         for i in range(a.shape[1]):
@@ -66,7 +75,7 @@ def _finite(a: np.ndarray) -> bool:  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit
 def _nonfinite_frame(pb, cb, rb, idx_pc, idx_cp, d2_cp) -> None:  # pragma: no cover - compiled
     """One frame with a NaN/Inf coordinate, with ``min``'s semantics: NaN propagates (a NaN distance is the
     minimum, the first NaN its index), so a NaN sample's Chamfer is NaN, never a finite value."""
@@ -93,7 +102,7 @@ def _nonfinite_frame(pb, cb, rb, idx_pc, idx_cp, d2_cp) -> None:  # pragma: no c
         d2_cp[q] = best
 
 
-@njit(cache=True, nogil=True)
+@njit
 def _distance_rows(outer: np.ndarray, o0: int, nq: int, inner: np.ndarray, tmp: np.ndarray) -> None:  # pragma: no cover
     """``tmp[r, i] = Σ_k (outer[k, o0 + r] − inner[k, i])²`` for ``r < nq ≤ 4``, coordinate by coordinate; four
     outer points per pass over ``inner [D, P]`` (each inner point loaded once per four), D = 2, 3 unrolled."""
@@ -138,7 +147,7 @@ def _distance_rows(outer: np.ndarray, o0: int, nq: int, inner: np.ndarray, tmp: 
                     tmp[r, i] = tmp[r, i] + t * t
 
 
-@njit(cache=True, nogil=True)
+@njit
 def nearest_kernel(
     p: np.ndarray,
     c: np.ndarray,

@@ -1,6 +1,7 @@
-"""The Chamfer term (SPEC §5) equals the brute-force formula in value, gradient and second derivative: the blocked
-two-way search of ``ltsgns_pyro.nearest`` padded clouds and masks, empty
-clouds, broadcast sample dims, near ties; finite differences through the point-cloud target of the model."""
+"""The Chamfer term (SPEC §5) equals the brute-force formula in value, gradient and second derivative: the
+searches of ``ltsgns_pyro.nearest`` (every test twice: the compiled CPU search, and the torch searches other
+devices use) with padded clouds and masks, empty clouds, broadcast sample dims, near ties; finite differences
+through the point-cloud target of the model."""
 
 from __future__ import annotations
 
@@ -13,6 +14,16 @@ from ltsgns_pyro.likelihood import chamfer_distance
 from ltsgns_pyro.model import LTSGNS, ModelConfig
 from ltsgns_pyro.nearest import nearest_both_ways
 from ltsgns_pyro.tasks import TaskSet
+
+
+@pytest.fixture(params=["compiled", "torch"], autouse=True)
+def search(request, monkeypatch):
+    """Run each test with the compiled search and with the torch searches (what a GPU gets)."""
+    import ltsgns_pyro.nearest as nearest
+
+    if request.param == "torch":
+        monkeypatch.setattr(nearest, "_compiled_kernel", lambda: None)
+    return request.param
 
 
 def brute_force(pred, cloud, mask=None):

@@ -140,3 +140,39 @@ def test_sampled_search_at_two_level_sizes_equals_brute_force(kind, dtype):
     real = mask.expand(d2_cp.shape)
     assert torch.equal(d2_cp[real], d2.amin(-2)[real])
     assert torch.equal(torch.gather(d2, -2, i_cp.unsqueeze(-2)).squeeze(-2)[real], d2.amin(-2)[real])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("P1,P2", [(40, 90), (90, 40)])
+def test_compiled_non_finite_frames_follow_min_exactly(dtype, P1, P2):
+    """NaN/Inf in predictions *and* clouds, with padded cloud points (one of them NaN): every output is
+    brute-force ``min``'s (NaN propagates, its first index wins), not only the finite rows'."""
+    pred, cloud = scene("wide", dtype, S=3, L=4, P1=P1, P2=P2, seed=11)
+    pred[0, 1, 5, 2] = float("nan")
+    pred[1, 2, :, :] = float("nan")
+    pred[2, 0, 3, 0] = float("inf")
+    cloud[3, 7, 1] = float("nan")
+    cloud[2, 4, 0] = float("-inf")
+    mask = torch.rand(cloud.shape[:-1], generator=torch.Generator().manual_seed(3)) > 0.3
+    mask[3, 7] = False  # the NaN cloud point is padding: ignored by pred -> cloud, seen by cloud -> pred
+    mask[0] = False  # a cloud without real points
+    i_pc, i_cp, d2_cp = nearest.nearest_both_ways(pred, cloud, mask, backend="compiled")
+    d2, masked = brute(pred, cloud, mask)
+    has = mask.any(-1).expand(i_pc.shape[:-1])
+    assert torch.equal(i_pc[has], masked.min(-1).indices[has]) and (i_pc[~has] == 0).all()
+    assert torch.equal(i_cp, d2.min(-2).indices)
+    want = d2.min(-2).values
+    assert torch.equal(torch.isnan(d2_cp), torch.isnan(want))
+    assert torch.equal(d2_cp.nan_to_num(0.0), want.nan_to_num(0.0))  # inf stays inf: nan_to_num maps it to max
+    assert torch.isnan(d2_cp).any() and torch.isinf(d2_cp).any()
+
+
+def test_without_numba_every_search_is_a_torch_search(monkeypatch):
+    pred, cloud = scene("near", torch.float32, S=2, L=2)
+    want = nearest.nearest_both_ways(pred, cloud)
+    monkeypatch.setattr(nearest, "_compiled_kernel", lambda: None)
+    assert not nearest.compiled_applies(pred)
+    got = nearest.nearest_both_ways(pred, cloud)
+    assert all(torch.equal(a, b) for a, b in zip(want, got, strict=True))
+    with pytest.raises(ValueError, match="numba"):
+        nearest.nearest_both_ways(pred, cloud, backend="compiled")

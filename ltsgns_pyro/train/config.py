@@ -344,7 +344,7 @@ def _tiny() -> RunConfig:
         ),
         data=DataConfig(task="plate", num_anchors=3, batch_cost=20.0, max_val_trajectories=4),
         train=TrainConfig(
-            epochs=25, batches_per_epoch=40, lr=2e-3, samples_per_component=10, semtrux_variant="SEMTRUX",
+            epochs=40, batches_per_epoch=40, lr=2e-3, samples_per_component=10, semtrux_variant="SEMTRUX",
             semtrux_iters=3, kl_bound=0.05, validate_every=5, val_iters=30,
         ),
         eval=EvalConfig(iters=60, samples_per_component=10, contexts=(1, 5, 10)),
