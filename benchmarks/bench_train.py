@@ -134,7 +134,7 @@ def bench_pointcloud(trajs, num_tasks: int, repeats: int, dense: bool, task: str
                for name, (ts, _, _) in variants.items()}
     glob = likelihood.chamfer_log_factor.__globals__
     real = glob["chamfer_distance"]
-    applies = [(g_, g_["compiled_applies"]) for g_ in (glob, nearest.nearest_both_ways.__globals__)]
+    applies = [(g_, g_["compiled_applies"]) for g_ in (glob, vars(nearest))]
     wall: dict[str, list[float]] = {name: [] for name in variants}
     cpu: dict[str, list[float]] = {name: [] for name in variants}
     try:

@@ -31,10 +31,11 @@ def _gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 def _nearest(
     pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Both-way nearest indices (``ltsgns_pyro.nearest``): the compiled exhaustive search on the CPU (it costs
-    less than the candidate search even for concentrated samples); elsewhere the sample-mean candidate search
-    when ``pred`` is ``[S, *L, P1, D]`` with S > 1 samples sharing ``cloud [*L, P2, D]``, else the blocked
-    dense search."""
+    """Both-way nearest indices (``ltsgns_pyro.nearest``): the compiled exhaustive search on the CPU (one
+    path whatever the samples' spread: for concentrated samples it costs less than the candidate search on the
+    plate and ~1.1× it on the tissue, both well under the dense torch search); elsewhere the sample-mean
+    candidate search when ``pred`` is ``[S, *L, P1, D]`` with S > 1 samples sharing ``cloud [*L, P2, D]``, else
+    the blocked dense search."""
     lead = cloud.shape[:-2]
     if not compiled_applies(pred) and pred.dim() == cloud.dim() + 1 and pred.shape[0] > 1 and pred.shape[1:-2] == lead:
         S, P1, D, P2 = pred.shape[0], pred.shape[-2], pred.shape[-1], cloud.shape[-2]

@@ -95,8 +95,8 @@ def nearest_both_ways(
     """Nearest-neighbour indices of ``pred [..., P1, D]`` against ``cloud [..., P2, D]`` (leading dims broadcast).
 
     ``backend``: ``"compiled"`` (:mod:`ltsgns_pyro.nearest_kernel`, CPU float32/float64 only: one fused pass,
-    3–4× cheaper), ``"torch"`` (blocked distance matrices, any device) or ``"auto"`` (compiled where it applies).
-    Both give identical results.
+    ~4× cheaper on one core), ``"torch"`` (blocked distance matrices, any device) or ``"auto"`` (compiled where
+    it applies). Both give identical results.
 
     Args:
         pred: predicted points.
