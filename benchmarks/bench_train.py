@@ -16,8 +16,10 @@ Measured side by side in one run, on simulated trajectories and the paper-sized 
    pointcloud_over_mesh=.. pointcloud_posterior_over_mesh=..``.
 4. A learned full tissue trajectory against the FEM simulator for the same trajectory, single thread both,
    each after a warm-up: prediction alone (anchor graph + encoder + decoder + ProDMP), and prediction + 100
-   SEMTRUX iterations (tissue-paper model; ``--quick`` times 10 iterations and scales by 10). Ratios of CPU
-   time (``time.process_time``: a shared core does not inflate it), wall times beside them.
+   SEMTRUX iterations (tissue-paper model; ``--quick`` times 10 iterations and scales by 10), and the prediction
+   with bfloat16 matrix products (``torch.autocast``; a line ``learned_bf16_vs_fem=``, not in the last line: an
+   option that changes the predictions). Ratios of CPU time (``time.process_time``: a shared core does not inflate
+   it), wall times beside them.
 
 Usage: ``python benchmarks/bench_train.py [--quick] [--threads N]``. Last line:
 ``train_ms_per_graph=X semtrux_share=Y infer100_s_per_task=Z learned_vs_fem=R learned_with_inference_vs_fem=Q``.
@@ -199,10 +201,19 @@ def bench_fem(quick: bool) -> tuple[float, float]:
         with torch.inference_mode():
             model.predict(batch, z)
 
+    def learned_bf16() -> None:  # the same prediction with bfloat16 matrix products (torch.autocast)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            learned()
+
     learned()
-    runs = [_timed(learned) for _ in range(5 if quick else 15)]
+    learned_bf16()
+    runs, runs16 = [], []
+    for _ in range(5 if quick else 15):  # interleaved
+        runs.append(_timed(learned))
+        runs16.append(_timed(learned_bf16))
     pred_w = statistics.median(r[0] for r in runs)
     pred_c = statistics.median(r[1] for r in runs)
+    pred16_c = statistics.median(r[1] for r in runs16)
     batch = next(ts.test_batches(10, batch_size=1))
     n = 10 if quick else 100
     pred = make_predictor(model, len(ts), replace(cfg, eval=replace(cfg.eval, samples_per_component=40)), 0, iters=n)
@@ -215,6 +226,9 @@ def bench_fem(quick: bool) -> tuple[float, float]:
         f"{fem_c / pred_c:.0f}x (wall {fem_w / pred_w:.0f}x); prediction + 100 SEMTRUX iterations "
         f"{inf_c + pred_c:.2f} s: {fem_c / (inf_c + pred_c):.2f}x" + (" [10 iterations timed, x10]" if quick else "")
     )
+    print(f"learned prediction with bfloat16 autocast {1e3 * pred16_c:.1f} ms CPU: {fem_c / pred16_c:.0f}x the FEM "
+          f"(fp32 {fem_c / pred_c:.0f}x); an option, not the default: it changes the predictions")
+    print(f"learned_bf16_vs_fem={fem_c / pred16_c:.1f}")
     return fem_c / pred_c, fem_c / (inf_c + pred_c)
 
 
