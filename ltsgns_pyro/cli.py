@@ -143,6 +143,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     out = evaluate_run(
         args.run, args.data, split=args.split, contexts=contexts, context_type=args.context_type, iters=args.iters,
         samples=args.samples, out_dir=args.out, progress=not args.quiet, method=args.method,
+        prediction_dtype=args.prediction_dtype,
     )
     for r in out.rows:
         print(
@@ -206,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--samples", type=int, default=None, help="samples of the posterior-predictive mean")
     v.add_argument("--method", default=None, help="predictor to evaluate beside 'nothing moves' (default: the run's, "
                    "ltsgns or the baseline's)")
+    v.add_argument("--prediction-dtype", default="float32", choices=["float32", "bfloat16"],
+                   help="LTS-GNS prediction after inference with bfloat16 matrix products (torch.autocast; faster on "
+                   "CPUs with AVX512_BF16 and on GPUs; inference stays float32)")
     v.add_argument("--out", default=None, help="output folder (default RUN/eval_{split}_{context-type})")
     v.add_argument("--threads", type=int, default=None)
     v.add_argument("--quiet", action="store_true")

@@ -322,3 +322,23 @@ def test_coverage_is_one_fraction_per_task_with_its_own_free_nodes():
     cov = interval_coverage(draws, truth, torch.arange(3), free=free)
     assert cov.shape == (2,)
     torch.testing.assert_close(cov, torch.tensor([2 / 3, 1.0], dtype=torch.float64))
+
+
+def test_ltsgns_bfloat16_prediction_is_close_to_float32_and_keeps_the_recorded_path():
+    """``prediction_dtype="bfloat16"``: the same inference (float32, same seeded streams), the prediction under
+    autocast within bf16 rounding of the float32 one, returned in the model's dtype, the recorded path exact."""
+    tasks = TaskSet(TRAJS)
+    model = _lts_model(tasks)
+    cfg = SemtruxConfig(num_components=1, dim=2, samples_per_component=4)
+    batch = next(tasks.test_batches(4)).without_truth()
+    pos, fixed = _recorded(batch)
+    out32 = LTSGNSPredictor(model, len(tasks), cfg, iters=2, calibration_samples=8)(batch, 3)
+    out16 = LTSGNSPredictor(model, len(tasks), cfg, iters=2, calibration_samples=8, prediction_dtype="bfloat16")(
+        batch, 3)
+    for a, b in ((out32.single, out16.single), (out32.mean, out16.mean), (out32.draws, out16.draws)):
+        assert b.dtype == a.dtype == next(model.parameters()).dtype
+        # bf16 keeps 8 bits (relative 0.4 %) of every matrix-product input, the coordinates included (|x| ~ 1)
+        assert 0 < float((a - b).abs().max()) <= 2e-2 * float(a.abs().max())
+    assert torch.equal(out16.single[fixed], pos[fixed])
+    with pytest.raises(ValueError, match="prediction_dtype"):
+        LTSGNSPredictor(model, len(tasks), cfg, prediction_dtype="float16")

@@ -3,6 +3,8 @@ evaluation outputs and a reduced main job."""
 
 from __future__ import annotations
 
+import json
+
 import os
 import re
 import signal
@@ -296,6 +298,16 @@ def test_evaluate_cli_writes_tables_and_figures(data_dir, tmp_path):
     assert all(r["num_trajectories"] == 2 for r in rows)
     assert 0 <= rows[0]["coverage90"] <= 1 and rows[0]["inference_s_per_task"] > 0
     assert rows[1]["rollout_mse"] == rows[3]["rollout_mse"]  # nothing moves ignores the context
+    # the bfloat16 prediction: recorded in eval.json, LTS-GNS rows close to float32 (bf16 rounding), nothing moves equal
+    bf = tmp_path / "bf16"
+    assert cli.main(["evaluate", str(out), "--data", str(data_dir), "--context", "1,4", "--iters", "3", "--samples",
+                     "3", "--quiet", "--threads", "1", "--prediction-dtype", "bfloat16", "--out", str(bf)]) == 0
+    rows16 = read_rows(bf / "eval.csv")
+    assert json.loads((bf / "eval.json").read_text())["meta"]["prediction_dtype"] == "bfloat16"
+    for a, b in zip(rows, rows16, strict=True):
+        assert b["rollout_mse"] == pytest.approx(a["rollout_mse"], rel=0.1)
+        if a["method"] == "nothing_moves":
+            assert b["rollout_mse"] == a["rollout_mse"]
 
 
 def test_reduced_main_job(tmp_path):

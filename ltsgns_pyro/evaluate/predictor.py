@@ -119,9 +119,14 @@ class LTSGNSPredictor:
         sigma: likelihood σ at test time (paper 0.01).
         calibration_samples: predictive draws for the spread and the 90 % interval.
         seed: seed of the guide's streams and of the posterior samples.
+        prediction_dtype: ``"float32"`` or ``"bfloat16"``: the prediction after inference (encoder, decoder,
+            ProDMP) under ``torch.autocast`` with bfloat16 matrix products (~1.8× faster on a CPU with
+            AVX512_BF16; the predictions differ by bf16 rounding, returned in the model's dtype); SEMTRUX inference
+            always runs in the model's dtype.
     """
 
     name = "ltsgns"
+    PREDICTION_DTYPES = ("float32", "bfloat16")
 
     def __init__(
         self,
@@ -132,10 +137,14 @@ class LTSGNSPredictor:
         sigma: float = 0.01,
         calibration_samples: int = 32,
         seed: int = 0,
+        prediction_dtype: str = "float32",
     ) -> None:
+        if prediction_dtype not in self.PREDICTION_DTYPES:
+            raise ValueError(f"prediction_dtype: expected one of {self.PREDICTION_DTYPES}, got {prediction_dtype!r}")
         self.model = model
         self.guide = GMMGuide(model, num_tasks=num_tasks, config=config, seed=seed)
         self.iters, self.sigma, self.calibration_samples, self.seed = iters, sigma, calibration_samples, seed
+        self.prediction_dtype = prediction_dtype
 
     def infer(self, batch: TaskBatch) -> float:
         """Fresh rows from the prior and ``iters`` SEMTRUX iterations; returns the wall time."""
@@ -154,9 +163,11 @@ class LTSGNSPredictor:
         return self.guide.sample_latent(n, ids, g).to(device=p.device, dtype=p.dtype)
 
     def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction:
-        batch = batch.to(next(self.model.parameters()).device)
+        p = next(self.model.parameters())
+        batch = batch.to(p.device)
         inference_s = self.infer(batch)
-        with torch.no_grad():
+        low = self.prediction_dtype == "bfloat16"
+        with torch.no_grad(), torch.autocast(p.device.type, dtype=torch.bfloat16, enabled=low):
             t0 = time.perf_counter()
             enc = self.model.encode(batch)
             single = apply_prescribed(self.model.predict(batch, self._z(1, batch, 0)[0], encoding=enc), batch)
@@ -168,4 +179,6 @@ class LTSGNSPredictor:
             g = torch.Generator().manual_seed(stream_seed(self.seed, Stream.PREDICT, 3, batch.context_size))
             draws = draws + self.sigma * torch.randn(draws.shape, generator=g, dtype=draws.dtype).to(draws.device)
             draws = apply_prescribed(draws, batch)  # noise-free on the recorded path: zero spread there
+        if low:
+            single, mean, draws = (t.to(p.dtype) for t in (single, mean, draws))
         return Prediction(single, mean, draws, inference_s, prediction_s)

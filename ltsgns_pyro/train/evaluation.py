@@ -25,6 +25,7 @@ from ltsgns_pyro.baselines.train import CHECKPOINT_NAME
 from ltsgns_pyro.evaluate import (
     BaselineTaskPredictor,
     EvalResult,
+    LTSGNSPredictor,
     NothingMovesPredictor,
     Predictor,
     evaluate,
@@ -72,6 +73,7 @@ def evaluate_run(
     method: str | None = None,
     seed: int = 0,
     device: str = "cpu",
+    prediction_dtype: str = "float32",
 ) -> EvalResult:
     """Evaluate ``run_dir``'s best checkpoint (a baseline run: its ``checkpoint.pt``) on ``DIR/{task}_{split}.h5``;
     outputs in ``out_dir``. ``method`` defaults to the run's (``ltsgns`` or the baseline's); another is refused."""
@@ -101,14 +103,22 @@ def evaluate_run(
     tasks = load_tasks(data_dir, cfg, split, context=context_type)
     if model is None:
         model = model_from_checkpoint(tasks, cfg, ck, device)
+    if prediction_dtype not in LTSGNSPredictor.PREDICTION_DTYPES:
+        raise ValueError(f"--prediction-dtype: expected one of {LTSGNSPredictor.PREDICTION_DTYPES}, got "
+                         f"{prediction_dtype!r}")
     predictors = [METHODS[method](model, tasks, cfg, seed), NothingMovesPredictor()]
+    if prediction_dtype != "float32":
+        if not isinstance(predictors[0], LTSGNSPredictor):
+            raise ValueError(f"--prediction-dtype {prediction_dtype}: only for LTS-GNS runs, not {method!r}")
+        predictors[0].prediction_dtype = prediction_dtype
     n_batches = -(-len(tasks) // e.batch_size) * len(e.contexts) * len(predictors)
     with tqdm(total=n_batches, desc=f"evaluate {split}", disable=not progress) as bar:
         result = evaluate(predictors, tasks, e.contexts, samples=e.samples, batch_size=e.batch_size, seed=seed,
                           progress=bar)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval_{split}_{context_type}"
     meta = {"run": str(run_dir), "data": str(data_dir), "split": split, "context_type": context_type,
-            "iters": e.iters, "samples": e.samples, "checkpoint_step": step, "method": method}
+            "iters": e.iters, "samples": e.samples, "checkpoint_step": step, "method": method,
+            "prediction_dtype": prediction_dtype}
     write_results(result, out, meta)
     write_figures(result, out, method=method)
     return result
