@@ -4,7 +4,6 @@ evaluation outputs and a reduced main job."""
 from __future__ import annotations
 
 import json
-
 import os
 import re
 import signal
