@@ -339,6 +339,9 @@ def test_ltsgns_bfloat16_prediction_is_close_to_float32_and_keeps_the_recorded_p
         assert b.dtype == a.dtype == next(model.parameters()).dtype
         # bf16 keeps 8 bits (relative 0.4 %) of every matrix-product input, the coordinates included (|x| ~ 1)
         assert 0 < float((a - b).abs().max()) <= 2e-2 * float(a.abs().max())
-    assert torch.equal(out16.single[fixed], pos[fixed])
+    for got in (out16.single, out16.mean, *out16.draws):
+        assert torch.equal(got[fixed], pos[fixed])
     with pytest.raises(ValueError, match="prediction_dtype"):
         LTSGNSPredictor(model, len(tasks), cfg, prediction_dtype="float16")
+    with pytest.raises(ValueError, match="float32 model"):  # autocast would leave a float64 model as it is
+        LTSGNSPredictor(model.double(), len(tasks), cfg, prediction_dtype="bfloat16")(batch.to(dtype=torch.float64), 3)

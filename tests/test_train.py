@@ -307,6 +307,8 @@ def test_evaluate_cli_writes_tables_and_figures(data_dir, tmp_path):
         assert b["rollout_mse"] == pytest.approx(a["rollout_mse"], rel=0.1)
         if a["method"] == "nothing_moves":
             assert b["rollout_mse"] == a["rollout_mse"]
+        else:
+            assert b["rollout_mse"] != a["rollout_mse"]  # the option does something
 
 
 def test_reduced_main_job(tmp_path):

@@ -164,21 +164,23 @@ class LTSGNSPredictor:
 
     def __call__(self, batch: TaskBatch, num_samples: int) -> Prediction:
         p = next(self.model.parameters())
+        low = self.prediction_dtype == "bfloat16"
+        if low and p.dtype != torch.float32:
+            raise ValueError(f"prediction_dtype 'bfloat16': needs a float32 model, got {p.dtype} (autocast leaves it)")
         batch = batch.to(p.device)
         inference_s = self.infer(batch)
-        low = self.prediction_dtype == "bfloat16"
+
+        def predict(z: torch.Tensor, enc: object) -> torch.Tensor:  # in the model's dtype, whatever autocast did
+            return self.model.predict(batch, z, encoding=enc).to(p.dtype)
+
         with torch.no_grad(), torch.autocast(p.device.type, dtype=torch.bfloat16, enabled=low):
             t0 = time.perf_counter()
             enc = self.model.encode(batch)
-            single = apply_prescribed(self.model.predict(batch, self._z(1, batch, 0)[0], encoding=enc), batch)
+            single = apply_prescribed(predict(self._z(1, batch, 0)[0], enc), batch)
             prediction_s = time.perf_counter() - t0
-            mean = apply_prescribed(self.model.predict(batch, self._z(num_samples, batch, 1), encoding=enc).mean(0),
-                                    batch)
-            zc = self._z(self.calibration_samples, batch, 2)
-            draws = self.model.predict(batch, zc, encoding=enc)
+            mean = apply_prescribed(predict(self._z(num_samples, batch, 1), enc).mean(0), batch)
+            draws = predict(self._z(self.calibration_samples, batch, 2), enc)
             g = torch.Generator().manual_seed(stream_seed(self.seed, Stream.PREDICT, 3, batch.context_size))
             draws = draws + self.sigma * torch.randn(draws.shape, generator=g, dtype=draws.dtype).to(draws.device)
             draws = apply_prescribed(draws, batch)  # noise-free on the recorded path: zero spread there
-        if low:
-            single, mean, draws = (t.to(p.dtype) for t in (single, mean, draws))
         return Prediction(single, mean, draws, inference_s, prediction_s)

@@ -79,6 +79,9 @@ def evaluate_run(
     outputs in ``out_dir``. ``method`` defaults to the run's (``ltsgns`` or the baseline's); another is refused."""
     if method is not None and method not in METHODS:
         raise ValueError(f"--method: unknown method {method!r}; known: {sorted(METHODS)}")
+    if prediction_dtype not in LTSGNSPredictor.PREDICTION_DTYPES:
+        raise ValueError(f"--prediction-dtype: expected one of {LTSGNSPredictor.PREDICTION_DTYPES}, got "
+                         f"{prediction_dtype!r}")
     if is_baseline_run(run_dir):
         trained = load_baseline(run_dir, device=device)
         if method is not None and method != trained.config.method:
@@ -103,9 +106,6 @@ def evaluate_run(
     tasks = load_tasks(data_dir, cfg, split, context=context_type)
     if model is None:
         model = model_from_checkpoint(tasks, cfg, ck, device)
-    if prediction_dtype not in LTSGNSPredictor.PREDICTION_DTYPES:
-        raise ValueError(f"--prediction-dtype: expected one of {LTSGNSPredictor.PREDICTION_DTYPES}, got "
-                         f"{prediction_dtype!r}")
     predictors = [METHODS[method](model, tasks, cfg, seed), NothingMovesPredictor()]
     if prediction_dtype != "float32":
         if not isinstance(predictors[0], LTSGNSPredictor):
