@@ -55,6 +55,8 @@ def test_cli_train_and_evaluate_a_baseline(method, data_dir, tmp_path, capsys):
     assert (out / "eval.json").is_file()
     assert cli.main(["evaluate", str(run), "--data", str(data_dir), "--method", "ltsgns", "--quiet"]) == 2
     assert "is a" in capsys.readouterr().err
+    assert cli.main(["evaluate", str(run), "--data", str(data_dir), "--prediction-dtype", "bfloat16", "--quiet"]) == 2
+    assert "only for LTS-GNS runs" in capsys.readouterr().err
 
 
 def test_baseline_config_errors_name_key_and_file(data_dir, tmp_path, capsys):

@@ -87,6 +87,8 @@ def evaluate_run(
         if method is not None and method != trained.config.method:
             raise ValueError(f"--method {method}: {run_dir} is a {trained.config.method!r} run")
         method = trained.config.method
+        if prediction_dtype != "float32":  # before loading any data
+            raise ValueError(f"--prediction-dtype {prediction_dtype}: only for LTS-GNS runs, not {method!r}")
         cfg = RunConfig(data=DataConfig(task=trained.config.task))
         model, step = trained, trained.step
     else:
@@ -107,9 +109,7 @@ def evaluate_run(
     if model is None:
         model = model_from_checkpoint(tasks, cfg, ck, device)
     predictors = [METHODS[method](model, tasks, cfg, seed), NothingMovesPredictor()]
-    if prediction_dtype != "float32":
-        if not isinstance(predictors[0], LTSGNSPredictor):
-            raise ValueError(f"--prediction-dtype {prediction_dtype}: only for LTS-GNS runs, not {method!r}")
+    if isinstance(predictors[0], LTSGNSPredictor):
         predictors[0].prediction_dtype = prediction_dtype
     n_batches = -(-len(tasks) // e.batch_size) * len(e.contexts) * len(predictors)
     with tqdm(total=n_batches, desc=f"evaluate {split}", disable=not progress) as bar:
