@@ -7,8 +7,11 @@ Works on plain tensors only (no imports from other ``ltsgns_pyro`` packages).
 * :class:`NodeDecoder` — ``(h, z) -> ProDMPParameters(weights [..., N, D, W], goal [..., N, D], tau [..., N])``
 * :class:`TrajectoryHead` — ``(params, y0 [..., N, D], times) -> positions [..., Q, N, D]``
 * :func:`rk4_prodmp` — RK4 reference integration of the ProDMP ODE
+* :mod:`~ltsgns_pyro.nn.dense` — the affine map of every layer (oneDNN on AVX-512 CPUs, ``set_linear_backend``)
+* :mod:`~ltsgns_pyro.nn.fused` — compiled prediction passes of the MPN updates (``set_fused_backend``)
 """
 
+from ltsgns_pyro.nn import dense, fused
 from ltsgns_pyro.nn.decoder import NodeDecoder, ProDMPParameters, TrajectoryHead
 from ltsgns_pyro.nn.mlp import MLP, NEGATIVE_SLOPE, Embedding
 from ltsgns_pyro.nn.mpn import (
@@ -34,6 +37,8 @@ __all__ = [
     "ProDMP",
     "ProDMPParameters",
     "TrajectoryHead",
+    "dense",
+    "fused",
     "inverse_in_degree",
     "rk4_prodmp",
     "scatter_mean",

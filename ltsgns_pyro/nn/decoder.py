@@ -18,6 +18,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ltsgns_pyro.nn.dense import linear
 from ltsgns_pyro.nn.mlp import NEGATIVE_SLOPE
 from ltsgns_pyro.nn.prodmp import ProDMP, tau_from_logit
 
@@ -76,28 +77,28 @@ class NodeDecoder(nn.Module):
         if h.shape[-1] != self.latent:
             raise ValueError(f"h must end with latent size {self.latent}, got {tuple(h.shape)}")
         if self.z_dim == 0:
-            return self.first(h)
+            return linear(h, self.first.weight, self.first.bias)
         if z is None or z.shape[-1] != self.z_dim:
             raise ValueError(f"z must end with z_dim {self.z_dim}, got {None if z is None else tuple(z.shape)}")
         if batch is not None and (h.dim() != 2 or batch.shape != h.shape[:1]):
             raise ValueError(f"with batch, h must be [N, H] and batch [N]; got {tuple(h.shape)}, {tuple(batch.shape)}")
         w, b = self.first.weight, self.first.bias
         if self.split_first_layer:
-            zp = F.linear(z, w[:, self.latent :], b)  # [..., (B,) hidden]: once per sample and task
+            zp = linear(z, w[:, self.latent :], b)  # [..., (B,) hidden]: once per sample and task
             zp = zp.index_select(-2, batch) if batch is not None else zp.unsqueeze(-2)
-            return F.linear(h, w[:, : self.latent]) + zp  # W_h h once per node, broadcast over samples
+            return linear(h, w[:, : self.latent]) + zp  # W_h h once per node, broadcast over samples
         zn = z.index_select(-2, batch) if batch is not None else z.unsqueeze(-2)  # [..., N | 1, d]
         shape = torch.broadcast_shapes(h.shape[:-1], zn.shape[:-1])
         x = torch.cat([h.expand(*shape, h.shape[-1]), zn.expand(*shape, zn.shape[-1])], dim=-1)
-        return self.first(x)
+        return linear(x, w, b)
 
     def forward(
         self, h: torch.Tensor, z: torch.Tensor | None = None, batch: torch.Tensor | None = None
     ) -> ProDMPParameters:
         x = F.leaky_relu(self.first_layer(h, z, batch), NEGATIVE_SLOPE)
         for layer in self.hidden_layers:
-            x = F.leaky_relu(layer(x), NEGATIVE_SLOPE)
-        out = self.out(x)  # [..., N, D (W + 1) + 1]
+            x = F.leaky_relu(linear(x, layer.weight, layer.bias), NEGATIVE_SLOPE)
+        out = linear(x, self.out.weight, self.out.bias)  # [..., N, D (W + 1) + 1]
         tau = tau_from_logit(out[..., -1], self.tau_min, self.tau_range)
         wg = out[..., :-1].unflatten(-1, (self.out_dim, self.num_basis + 1))
         return ProDMPParameters(weights=wg[..., : self.num_basis], goal=wg[..., self.num_basis], tau=tau)

@@ -11,6 +11,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ltsgns_pyro.nn.dense import linear
+
 #: LeakyReLU negative slope used everywhere in ``ltsgns_pyro.nn`` (torch's default).
 NEGATIVE_SLOPE: float = 0.01
 
@@ -36,8 +38,8 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self.hidden_layers:
-            x = F.leaky_relu(layer(x), self.negative_slope)
-        return self.out(x)
+            x = F.leaky_relu(linear(x, layer.weight, layer.bias), self.negative_slope)
+        return linear(x, self.out.weight, self.out.bias)
 
 
 class Embedding(nn.Module):
@@ -55,4 +57,4 @@ class Embedding(nn.Module):
         self.norm = nn.LayerNorm(latent) if norm else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(self.linear(x))
+        return self.norm(linear(x, self.linear.weight, self.linear.bias))

@@ -14,6 +14,10 @@ The first edge layer ``W [h_src, h_dst, e] + b`` is split as ``W1 h_src + W2 h_d
 node projections ``W1 h``, ``W2 h`` computed on the N nodes *before* gathering to the E edges
 (``split_first_layer=True``; ~3x fewer edge FLOPs in that layer). ``split_first_layer=False`` evaluates
 the same function with the same parameters through the concatenation (the textbook form).
+
+Kernels: every affine map is :func:`~ltsgns_pyro.nn.dense.linear` (oneDNN on AVX-512 CPUs); outside autograd
+the gather + activation of the split edge layer and the residual LayerNorm of both updates are fused passes
+(:mod:`~ltsgns_pyro.nn.fused`). Same function, float32 rounding aside.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ltsgns_pyro.nn.dense import linear
+from ltsgns_pyro.nn.fused import edge_preactivation, residual_layer_norm
 from ltsgns_pyro.nn.mlp import MLP, NEGATIVE_SLOPE, Embedding
 
 
@@ -57,25 +63,24 @@ class EdgeUpdate(nn.Module):
         self.second = nn.Linear(hidden, latent)
         self.norm = nn.LayerNorm(latent)
 
-    def first_layer(
+    def hidden_layer(
         self, h: torch.Tensor, e: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, split: bool
     ) -> torch.Tensor:
-        """``W [h_src, h_dst, e] + b`` -> ``[E, hidden]``, split (project nodes, then gather) or concat."""
+        """``LeakyReLU(W [h_src, h_dst, e] + b)`` -> ``[E, hidden]``, split (project nodes, then gather) or concat."""
         w, b, H = self.first.weight, self.first.bias, self.latent
         if split:
-            p_src = F.linear(h, w[:, :H])  # [N, hidden]: W1 h on nodes, before gathering
-            p_dst = F.linear(h, w[:, H : 2 * H])  # [N, hidden]: W2 h
-            pre = torch.addmm(b, e, w[:, 2 * H :].t())  # [E, hidden]: W3 e + b
-            pre.add_(p_src.index_select(0, src))  # in place: addmm does not save its output
-            return pre.add_(p_dst.index_select(0, dst))
+            p_src = linear(h, w[:, :H])  # [N, hidden]: W1 h on nodes, before gathering
+            p_dst = linear(h, w[:, H : 2 * H])  # [N, hidden]: W2 h
+            pre = linear(e, w[:, 2 * H :], b)  # [E, hidden]: W3 e + b
+            return edge_preactivation(pre, p_src, p_dst, src, dst, NEGATIVE_SLOPE)  # + gathers, activated
         x = torch.cat([h.index_select(0, src), h.index_select(0, dst), e], dim=-1)  # [E, 3H]
-        return self.first(x)
+        return F.leaky_relu(linear(x, w, b), NEGATIVE_SLOPE)
 
     def forward(
         self, h: torch.Tensor, e: torch.Tensor, src: torch.Tensor, dst: torch.Tensor, split: bool = True
     ) -> torch.Tensor:
-        m = F.leaky_relu(self.first_layer(h, e, src, dst, split), NEGATIVE_SLOPE)
-        return e + self.norm(self.second(m))
+        m = self.hidden_layer(h, e, src, dst, split)
+        return residual_layer_norm(e, linear(m, self.second.weight, self.second.bias), self.norm)
 
 
 class NodeUpdate(nn.Module):
@@ -91,7 +96,7 @@ class NodeUpdate(nn.Module):
         self, h: torch.Tensor, e: torch.Tensor, dst: torch.Tensor, inv_deg: torch.Tensor
     ) -> torch.Tensor:
         agg = scatter_mean(e, dst, inv_deg)  # [N, H]
-        return h + self.norm(self.mlp(torch.cat([h, agg], dim=-1)))
+        return residual_layer_norm(h, self.mlp(torch.cat([h, agg], dim=-1)), self.norm)
 
 
 class MessagePassingBlock(nn.Module):

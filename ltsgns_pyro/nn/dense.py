@@ -1,0 +1,130 @@
+"""The affine map ``y = x Wᵀ + b`` of every layer in ``ltsgns_pyro.nn`` (SPEC §4), with a faster CPU kernel.
+
+PyTorch's CPU ``addmm`` goes to its BLAS (MKL), which on AMD processors runs its AVX2 code path even where
+the core has AVX-512: a ``[2028, 128] x [128, 128]`` product ran at 98 GFLOP/s on one Zen 5 core, against
+207 GFLOP/s through oneDNN's inner product (``torch.ops.mkldnn._linear_pointwise``), which picks its kernel
+from the instruction set and not the vendor. Both are float32 with float32 accumulation: the results agree to
+float32 rounding (bit-identical for the 128-wide products measured, a few ulp of the output's scale for
+wider ones), but not always bit for bit, so the choice is a switch (:func:`set_linear_backend`) and the
+default picks oneDNN only where it was measured faster.
+
+:func:`linear` uses oneDNN when all of these hold, else ``F.linear``:
+
+* backend ``"onednn"``, or ``"auto"`` on a CPU whose PyTorch capability is ``AVX512`` (or better);
+* ``x`` and ``W`` are float32 CPU tensors, autocast is off (it has its own lower-precision kernels);
+* the product is big enough that oneDNN's fixed cost (≈ 12 µs per call) is paid back: the contraction
+  has ``K ≥ 32`` and ``rows · K · N ≥ 2¹⁹`` (smaller ones — the z projections, the raw-feature
+  embeddings — stay on BLAS, where they are faster).
+
+Gradients: with autograd recording, :class:`_OneDNNLinear` computes ``∂x = ∂y W`` with oneDNN as well and
+``∂W = ∂yᵀ x``, ``∂b = Σ ∂y`` with BLAS (a ``[N, rows] x [rows, K]`` product that BLAS runs well and a
+transposed copy for oneDNN would not repay). Deterministic for a fixed thread count, like the BLAS path.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch.autograd.function import once_differentiable
+from torch.nn import functional as F
+
+LinearBackend = Literal["auto", "onednn", "blas"]
+_BACKENDS = ("auto", "onednn", "blas")
+_backend: LinearBackend = "auto"
+#: smallest ``rows · K · N`` sent to oneDNN (below it the per-call cost outweighs the faster kernel)
+MIN_WORK: int = 1 << 19
+#: smallest contraction length ``K`` sent to oneDNN
+MIN_K: int = 32
+
+
+def set_linear_backend(backend: LinearBackend) -> None:
+    """Choose the CPU kernel of :func:`linear`: ``"auto"`` (oneDNN on AVX-512 CPUs), ``"onednn"``, ``"blas"``."""
+    global _backend
+    if backend not in _BACKENDS:
+        raise ValueError(f"linear backend must be one of {_BACKENDS}, got {backend!r}")
+    if backend == "onednn" and not onednn_available():
+        raise RuntimeError("linear backend 'onednn' requested, but this PyTorch has no oneDNN linear kernel")
+    _backend = backend
+
+
+def linear_backend() -> LinearBackend:
+    """The backend set by :func:`set_linear_backend` (``"auto"`` unless changed)."""
+    return _backend
+
+
+def onednn_available() -> bool:
+    """Whether this PyTorch build has oneDNN and its ``_linear_pointwise`` kernel."""
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+def _avx512() -> bool:
+    return torch.backends.cpu.get_cpu_capability() in ("AVX512", "AMX")
+
+
+_AUTO: bool | None = None  # "auto" decision, computed once
+
+
+def _onednn_wanted() -> bool:
+    global _AUTO
+    if _backend == "blas":
+        return False
+    if _backend == "onednn":
+        return True
+    if _AUTO is None:
+        _AUTO = onednn_available() and _avx512()
+    return _AUTO
+
+
+def _applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    if x.dtype != torch.float32 or weight.dtype != torch.float32 or x.device.type != "cpu":
+        return False
+    if weight.device.type != "cpu" or torch.is_autocast_enabled("cpu"):
+        return False
+    n, k = weight.shape
+    return k >= MIN_K and x.numel() * n >= MIN_WORK and _onednn_wanted()
+
+
+def _pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    # the kernel needs contiguous operands: a strided weight view (a column block of a split layer) runs ~1000x
+    # slower; copying a [N, K] weight costs a few microseconds
+    return torch.ops.mkldnn._linear_pointwise(x.contiguous(), weight.contiguous(), bias, "none", [], "")
+
+
+class _OneDNNLinear(torch.autograd.Function):
+    """``y = x Wᵀ + b`` with oneDNN forward and ``∂x``; ``∂W``, ``∂b`` with BLAS (see the module docstring)."""
+
+    @staticmethod
+    def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:  # type: ignore[override]
+        return _pointwise(x, weight, bias)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:  # type: ignore[override]
+        x, weight, bias = inputs
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        x, weight = ctx.saved_tensors
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = _pointwise(grad, weight.t(), None) if grad.numel() else grad.new_zeros(x.shape)
+        g2 = grad.reshape(-1, grad.shape[-1])
+        if ctx.needs_input_grad[1]:
+            gw = g2.t().mm(x.reshape(-1, x.shape[-1]))
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            gb = g2.sum(0)
+        return gx, gw, gb
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``x [..., K] Wᵀ [K, N] + b [N] -> [..., N]``: ``F.linear``, with oneDNN where the module docstring says."""
+    if not _applies(x, weight):
+        return F.linear(x, weight, bias)
+    if torch.is_grad_enabled() and (
+        x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)
+    ):
+        return _OneDNNLinear.apply(x, weight, bias)
+    return _pointwise(x, weight, bias)

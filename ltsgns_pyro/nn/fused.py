@@ -1,0 +1,126 @@
+"""Two steps of every message-passing update fused into one pass each, for prediction (SPEC §4, MGN eqs. 1-2).
+
+* :func:`edge_preactivation`: ``LeakyReLU(W3 e + b + (W1 h)[src] + (W2 h)[dst])``, the hidden layer of the
+  edge MLP in split form (``mpn.py``), gathered and activated in place (bit-identical to the torch ops:
+  the same additions in the same order);
+* :func:`residual_layer_norm`: ``r + LN(y)``, the residual LayerNorm closing both updates: mean, biased
+  variance, normalise, scale, shift, add, written once. Its row sums are reassociated so that they vectorise
+  (NaN and Inf still propagate as in IEEE arithmetic), so it agrees with ``r + LN(y)`` to float32 rounding,
+  not bit for bit.
+
+Measured on one Zen 5 core for the tissue mesh (``[2028, 128]`` edge latents): 133 → 54 µs and 164 → 49 µs
+per call; over the 10 steps of the paper's processor ≈ 2.5 ms of an ≈ 19 ms learned trajectory. The passes
+are compiled with numba and taken outside autograd (prediction, evaluation) on float32 CPU tensors only;
+everywhere else (autograd recording, other dtypes or devices, numba missing, :func:`set_fused_backend`
+``"torch"``) the same functions run as the plain torch ops.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+FusedBackend = Literal["auto", "compiled", "torch"]
+_BACKENDS = ("auto", "compiled", "torch")
+_backend: FusedBackend = "auto"
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; the torch path still works without it
+    numba = None
+
+
+def _compile(**flags):  # noqa: ANN202 - a decorator factory
+    def wrap(fn):  # noqa: ANN001, ANN202
+        if numba is None:  # pragma: no cover
+            return None
+        try:
+            return numba.njit(cache=True, nogil=True, **flags)(fn)
+        except RuntimeError:  # no writable cache location: compile afresh in each process
+            return numba.njit(nogil=True, **flags)(fn)
+
+    return wrap
+
+
+@_compile()
+def _gather_leaky_rows(pre, p_src, p_dst, src, dst, slope):  # pragma: no cover - compiled
+    """``pre[e] = leaky(pre[e] + p_src[src[e]] + p_dst[dst[e]])`` in place (torch's ``x > 0 ? x : x·slope``)."""
+    n, h = pre.shape
+    for e in range(n):
+        a, b = src[e], dst[e]
+        for j in range(h):
+            v = pre[e, j] + p_src[a, j] + p_dst[b, j]
+            pre[e, j] = v if v > 0 else v * slope
+
+
+@_compile(fastmath={"reassoc", "contract"})
+def _residual_layer_norm_rows(y, res, gamma, beta, eps, out):  # pragma: no cover - compiled
+    """``out[i] = res[i] + (y[i] − mean) / sqrt(var + eps) · gamma + beta`` row by row (biased variance)."""
+    n, h = y.shape
+    inv_h = np.float32(1.0) / np.float32(h)
+    for i in range(n):
+        s = np.float32(0.0)
+        for j in range(h):
+            s += y[i, j]
+        m = s * inv_h
+        v = np.float32(0.0)
+        for j in range(h):
+            d = y[i, j] - m
+            v += d * d
+        r = np.float32(1.0) / np.sqrt(v * inv_h + eps)
+        for j in range(h):
+            out[i, j] = res[i, j] + ((y[i, j] - m) * r * gamma[j] + beta[j])
+
+
+def set_fused_backend(backend: FusedBackend) -> None:
+    """``"auto"`` (the compiled passes where they apply), ``"compiled"`` (the same; an error without numba),
+    ``"torch"`` (always the plain torch ops)."""
+    global _backend
+    if backend not in _BACKENDS:
+        raise ValueError(f"fused backend must be one of {_BACKENDS}, got {backend!r}")
+    if backend == "compiled" and numba is None:
+        raise RuntimeError("fused backend 'compiled' requested, but numba cannot be imported")
+    _backend = backend
+
+
+def fused_backend() -> FusedBackend:
+    """The backend set by :func:`set_fused_backend` (``"auto"`` unless changed)."""
+    return _backend
+
+
+def _applies(*tensors: torch.Tensor) -> bool:
+    if _backend == "torch" or numba is None:
+        return False
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in tensors):
+        return False
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+
+
+def edge_preactivation(
+    pre: torch.Tensor, p_src: torch.Tensor, p_dst: torch.Tensor, src: torch.Tensor, dst: torch.Tensor,
+    negative_slope: float,
+) -> torch.Tensor:
+    """``LeakyReLU(pre + p_src[src] + p_dst[dst])`` for ``pre [E, H]``, ``p_* [N, H]``; may overwrite ``pre``."""
+    if _applies(pre, p_src, p_dst) and pre.dim() == 2 and pre.is_contiguous() and src.dtype == torch.long:
+        _gather_leaky_rows(pre.numpy(), p_src.contiguous().numpy(), p_dst.contiguous().numpy(),
+                           src.contiguous().numpy(), dst.contiguous().numpy(), np.float32(negative_slope))
+        return pre
+    pre = pre.add_(p_src.index_select(0, src))  # in place: the linear map does not save its output
+    return F.leaky_relu(pre.add_(p_dst.index_select(0, dst)), negative_slope)
+
+
+def residual_layer_norm(res: torch.Tensor, y: torch.Tensor, norm: nn.LayerNorm) -> torch.Tensor:
+    """``res + norm(y)`` for ``[rows, H]`` latents (MGN eqs. 1-2); compiled outside autograd (module docstring)."""
+    if (
+        norm.weight is None or norm.bias is None or not _applies(res, y, norm.weight, norm.bias)
+        or y.dim() != 2 or res.shape != y.shape or tuple(norm.normalized_shape) != (y.shape[1],)
+    ):
+        return res + norm(y)
+    out = torch.empty_like(y, memory_format=torch.contiguous_format)
+    _residual_layer_norm_rows(y.contiguous().numpy(), res.contiguous().numpy(), norm.weight.detach().numpy(),
+                              norm.bias.detach().numpy(), np.float32(norm.eps), out.numpy())
+    return out
