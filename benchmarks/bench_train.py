@@ -18,8 +18,10 @@ Measured side by side in one run, on simulated trajectories and the paper-sized 
    each after a warm-up: prediction alone (anchor graph + encoder + decoder + ProDMP), and prediction + 100
    SEMTRUX iterations (tissue-paper model; ``--quick`` times 10 iterations and scales by 10), and the prediction
    with bfloat16 matrix products (``torch.autocast``; a line ``learned_bf16_vs_fem=``, not in the last line: an
-   option that changes the predictions). Ratios of CPU time (``time.process_time``: a shared core does not inflate
-   it), wall times beside them.
+   option that changes the predictions), and the fp32 prediction with BLAS layers and the plain torch ops
+   (``set_linear_backend("blas")``, ``set_fused_backend("torch")``: the kernels before ``nn/dense.py`` and
+   ``nn/fused.py``; line ``learned_blas_vs_fem=``), all three interleaved. Ratios of CPU time
+   (``time.process_time``: a shared core does not inflate it), wall times beside them.
 
 Usage: ``python benchmarks/bench_train.py [--quick] [--threads N]``. Last line:
 ``train_ms_per_graph=X semtrux_share=Y infer100_s_per_task=Z learned_vs_fem=R learned_with_inference_vs_fem=Q``.
@@ -43,6 +45,7 @@ from inference import CallableTarget  # noqa: E402
 from ltsgns_pyro import likelihood, nearest  # noqa: E402
 from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
 from ltsgns_pyro.graph import AnchorGraphBuilder  # noqa: E402
+from ltsgns_pyro.nn import dense, fused  # noqa: E402
 from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
 from ltsgns_pyro.scenes.tissue import _settled as tissue_settled  # noqa: E402
 from ltsgns_pyro.tasks import TaskSet  # noqa: E402
@@ -205,15 +208,28 @@ def bench_fem(quick: bool) -> tuple[float, float]:
         with torch.autocast("cpu", dtype=torch.bfloat16):
             learned()
 
+    def learned_plain() -> None:  # the same fp32 prediction with BLAS layers and unfused torch ops (before)
+        lb, fb = dense.linear_backend(), fused.fused_backend()
+        dense.set_linear_backend("blas")
+        fused.set_fused_backend("torch")
+        try:
+            learned()
+        finally:
+            dense.set_linear_backend(lb)
+            fused.set_fused_backend(fb)
+
     learned()
     learned_bf16()
-    runs, runs16 = [], []
+    learned_plain()
+    runs, runs16, runs_plain = [], [], []
     for _ in range(5 if quick else 15):  # interleaved
         runs.append(_timed(learned))
         runs16.append(_timed(learned_bf16))
+        runs_plain.append(_timed(learned_plain))
     pred_w = statistics.median(r[0] for r in runs)
     pred_c = statistics.median(r[1] for r in runs)
     pred16_c = statistics.median(r[1] for r in runs16)
+    plain_c = statistics.median(r[1] for r in runs_plain)
     batch = next(ts.test_batches(10, batch_size=1))
     n = 10 if quick else 100
     pred = make_predictor(model, len(ts), replace(cfg, eval=replace(cfg.eval, samples_per_component=40)), 0, iters=n)
@@ -228,7 +244,11 @@ def bench_fem(quick: bool) -> tuple[float, float]:
     )
     print(f"learned prediction with bfloat16 autocast {1e3 * pred16_c:.1f} ms CPU: {fem_c / pred16_c:.0f}x the FEM "
           f"(fp32 {fem_c / pred_c:.0f}x); an option, not the default: it changes the predictions")
-    print(f"learned_bf16_vs_fem={fem_c / pred16_c:.1f}")
+    print(f"learned prediction with BLAS layers and unfused torch ops (set_linear_backend('blas'), "
+          f"set_fused_backend('torch'): the kernels before) {1e3 * plain_c:.1f} ms CPU: {fem_c / plain_c:.0f}x "
+          f"the FEM; "
+          f"default kernels {plain_c / pred_c:.2f}x faster")
+    print(f"learned_bf16_vs_fem={fem_c / pred16_c:.1f} learned_blas_vs_fem={fem_c / plain_c:.1f}")
     return fem_c / pred_c, fem_c / (inf_c + pred_c)
 
 

@@ -76,11 +76,18 @@ def test_autograd_and_other_dtypes_take_the_torch_ops(backend, monkeypatch) -> N
 
     monkeypatch.setattr(fused, "_residual_layer_norm_rows", refuse)
     monkeypatch.setattr(fused, "_gather_leaky_rows", refuse)
+    monkeypatch.setattr(fused, "_concat_mean_rows", refuse)
     res, y, norm = _latents(50, 16, seed=2)
     out = fused.residual_layer_norm(res, y, norm)  # the LayerNorm's parameters require grad
     assert out.grad_fn is not None
+    needs_grad = res.clone().requires_grad_()
+    assert fused.concat_mean_compiled(needs_grad, y, torch.zeros(50, dtype=torch.long), torch.ones(50)) is None
+    out = fused.edge_preactivation(y.clone(), needs_grad, res, torch.arange(50), torch.arange(50), 0.01)
+    assert out.grad_fn is not None
     with torch.no_grad():
         fused.residual_layer_norm(res.double(), y.double(), norm.double())
+        assert fused.concat_mean_compiled(res.double(), y.double(), torch.zeros(50, dtype=torch.long),
+                                          torch.ones(50, dtype=torch.float64)) is None
     backend("torch")
     with torch.no_grad():
         fused.residual_layer_norm(res, y, norm.float())
@@ -105,3 +112,22 @@ def test_mpn_prediction_matches_the_autograd_path(backend) -> None:
     with torch.inference_mode():
         compiled = mpn(x, ea, ei)
     torch.testing.assert_close(compiled, with_grad, rtol=1e-4, atol=2e-5)
+
+
+@needs_numba
+def test_concat_mean_is_bit_identical_and_isolated_nodes_get_zero(backend) -> None:
+    from ltsgns_pyro.nn import inverse_in_degree, scatter_mean
+
+    g = torch.Generator().manual_seed(5)
+    n, e, h = 200, 900, 64
+    dst = torch.randint(0, n - 3, (e,), generator=g)  # the last three nodes have no incoming edges
+    hs, es = torch.randn(n, h, generator=g), torch.randn(e, h, generator=g)
+    inv = inverse_in_degree(dst, n, torch.float32)
+    ref = torch.cat([hs, scatter_mean(es, dst, inv)], dim=-1)
+    backend("compiled")
+    with torch.no_grad():
+        ours = fused.concat_mean_compiled(hs, es, dst, inv)
+    assert ours is not None and torch.equal(ours, ref)
+    assert torch.equal(ours[-3:, h:], torch.zeros(3, h))
+    backend("torch")
+    assert fused.concat_mean_compiled(hs, es, dst, inv) is None

@@ -3,6 +3,9 @@
 * :func:`edge_preactivation`: ``LeakyReLU(W3 e + b + (W1 h)[src] + (W2 h)[dst])``, the hidden layer of the
   edge MLP in split form (``mpn.py``), gathered and activated in place (bit-identical to the torch ops:
   the same additions in the same order);
+* :func:`concat_mean_compiled`: ``[h, mean_{i->j} e_ij]``, the node MLP's input: the mean aggregation
+  written beside the node latents (bit-identical to ``index_add_``, scaling and ``cat``: the same additions
+  in the same order);
 * :func:`residual_layer_norm`: ``r + LN(y)``, the residual LayerNorm closing both updates: mean, biased
   variance, normalise, scale, shift, add, written once. Its row sums are reassociated so that they vectorise
   (NaN and Inf still propagate as in IEEE arithmetic), so it agrees with ``r + LN(y)`` to float32 rounding,
@@ -76,6 +79,24 @@ def _residual_layer_norm_rows(y, res, gamma, beta, eps, out):  # pragma: no cove
             out[i, j] = res[i, j] + ((y[i, j] - m) * r * gamma[j] + beta[j])
 
 
+@_compile()
+def _concat_mean_rows(h, e, dst, inv_count, out):  # pragma: no cover - compiled
+    """``out = [h, mean of e over dst]``: ``index_add_``'s additions in edge order, then the scaling."""
+    n, k = h.shape
+    for i in range(n):
+        for j in range(k):
+            out[i, j] = h[i, j]
+            out[i, k + j] = 0.0
+    for r in range(e.shape[0]):
+        t = dst[r]
+        for j in range(k):
+            out[t, k + j] += e[r, j]
+    for i in range(n):
+        c = inv_count[i]
+        for j in range(k):
+            out[i, k + j] *= c
+
+
 def set_fused_backend(backend: FusedBackend) -> None:
     """``"auto"`` (the compiled passes where they apply), ``"compiled"`` (the same; an error without numba),
     ``"torch"`` (always the plain torch ops)."""
@@ -92,6 +113,11 @@ def fused_backend() -> FusedBackend:
     return _backend
 
 
+def _np(t: torch.Tensor) -> np.ndarray:
+    """The tensor's memory as an array (no copy; detached, so a tensor that requires grad under no_grad works)."""
+    return t.detach().numpy()
+
+
 def _applies(*tensors: torch.Tensor) -> bool:
     if _backend == "torch" or numba is None:
         return False
@@ -106,8 +132,8 @@ def edge_preactivation(
 ) -> torch.Tensor:
     """``LeakyReLU(pre + p_src[src] + p_dst[dst])`` for ``pre [E, H]``, ``p_* [N, H]``; may overwrite ``pre``."""
     if _applies(pre, p_src, p_dst) and pre.dim() == 2 and pre.is_contiguous() and src.dtype == torch.long:
-        _gather_leaky_rows(pre.numpy(), p_src.contiguous().numpy(), p_dst.contiguous().numpy(),
-                           src.contiguous().numpy(), dst.contiguous().numpy(), np.float32(negative_slope))
+        _gather_leaky_rows(_np(pre), _np(p_src), _np(p_dst),  # strided views are fine here
+                           _np(src.contiguous()), _np(dst.contiguous()), np.float32(negative_slope))
         return pre
     pre = pre.add_(p_src.index_select(0, src))  # in place: the linear map does not save its output
     return F.leaky_relu(pre.add_(p_dst.index_select(0, dst)), negative_slope)
@@ -121,6 +147,20 @@ def residual_layer_norm(res: torch.Tensor, y: torch.Tensor, norm: nn.LayerNorm) 
     ):
         return res + norm(y)
     out = torch.empty_like(y, memory_format=torch.contiguous_format)
-    _residual_layer_norm_rows(y.contiguous().numpy(), res.contiguous().numpy(), norm.weight.detach().numpy(),
-                              norm.bias.detach().numpy(), np.float32(norm.eps), out.numpy())
+    _residual_layer_norm_rows(_np(y.contiguous()), _np(res.contiguous()), _np(norm.weight),
+                              _np(norm.bias), np.float32(norm.eps), _np(out))
+    return out
+
+
+def concat_mean_compiled(
+    h: torch.Tensor, e: torch.Tensor, dst: torch.Tensor, inv_count: torch.Tensor
+) -> torch.Tensor | None:
+    """``[h, mean_{i->j} e_ij]`` -> ``[N, 2H]`` (the node MLP's input, MGN eq. 2) in one compiled pass, or None
+    where the pass does not apply (then the caller concatenates ``h`` with ``mpn.scatter_mean``)."""
+    if not _applies(h, e, inv_count) or h.dim() != 2 or e.dim() != 2 or e.shape[1] != h.shape[1]:
+        return None
+    if dst.dtype != torch.long or inv_count.shape != h.shape[:1]:
+        return None
+    out = torch.empty(h.shape[0], 2 * h.shape[1], dtype=h.dtype)
+    _concat_mean_rows(_np(h), _np(e), _np(dst), _np(inv_count), _np(out))
     return out

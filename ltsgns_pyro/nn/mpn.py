@@ -27,7 +27,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ltsgns_pyro.nn.dense import linear
-from ltsgns_pyro.nn.fused import edge_preactivation, residual_layer_norm
+from ltsgns_pyro.nn.fused import concat_mean_compiled, edge_preactivation, residual_layer_norm
 from ltsgns_pyro.nn.mlp import MLP, NEGATIVE_SLOPE, Embedding
 
 
@@ -95,8 +95,10 @@ class NodeUpdate(nn.Module):
     def forward(
         self, h: torch.Tensor, e: torch.Tensor, dst: torch.Tensor, inv_deg: torch.Tensor
     ) -> torch.Tensor:
-        agg = scatter_mean(e, dst, inv_deg)  # [N, H]
-        return residual_layer_norm(h, self.mlp(torch.cat([h, agg], dim=-1)), self.norm)
+        x = concat_mean_compiled(h, e, dst, inv_deg)  # [h, mean of incoming e'] in one pass, or None
+        if x is None:
+            x = torch.cat([h, scatter_mean(e, dst, inv_deg)], dim=-1)  # [N, 2H]
+        return residual_layer_norm(h, self.mlp(x), self.norm)
 
 
 class MessagePassingBlock(nn.Module):
