@@ -37,7 +37,7 @@ from pyro.nn import PyroModule
 from ltsgns_pyro.families import family
 from ltsgns_pyro.graph import GraphSpec, mesh_node_index
 from ltsgns_pyro.likelihood import chamfer_log_factor, gaussian_log_likelihood
-from ltsgns_pyro.nn import MessagePassingNetwork, NodeDecoder, ProDMP, ProDMPParameters, TrajectoryHead
+from ltsgns_pyro.nn import MessagePassingNetwork, NodeDecoder, ProDMP, ProDMPParameters, TrajectoryHead, dense
 from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskBatch
 
@@ -305,7 +305,8 @@ class LTSGNS(PyroModule):
         The fast path for inference: the returned callable reuses one :class:`Encoding` for every call. Its
         values are per task and unscaled (no ``N / B`` factor: that belongs to the ELBO of the plate). Use it
         with ``GMMGuide.update(target=..., task_ids=batch.task_ids)``. Model parameters are not detached;
-        differentiate with ``torch.autograd.grad(..., inputs=z)`` so no parameter accumulates ``.grad``.
+        differentiate with ``torch.autograd.grad(..., inputs=z)`` so no parameter accumulates ``.grad``; the layers run
+        under :func:`~ltsgns_pyro.nn.dense.frozen_weights` (their weights detached), so θ gets no gradient through it.
         """
         batch.check_compatible(self.spec.dim, self.dtype)
         encoding = self.encode(batch) if batch.context_size else None
@@ -313,7 +314,8 @@ class LTSGNS(PyroModule):
 
         def log_p_tilde(z: torch.Tensor) -> torch.Tensor:
             zz = z.to(self.dtype)
-            ll = self.log_likelihood(batch, zz, encoding, sigma) if encoding is not None else 0.0
+            with dense.frozen_weights():  # ∇_z only: no weight gradient is computed (nn/dense.py)
+                ll = self.log_likelihood(batch, zz, encoding, sigma) if encoding is not None else 0.0
             return prior.log_prob(zz) + ll
 
         return log_p_tilde

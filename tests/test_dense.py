@@ -90,7 +90,7 @@ def test_gradients_match_autograd_of_f_linear(backend, calls, with_bias: bool) -
 
 @needs_onednn
 def test_only_some_inputs_need_grad(backend) -> None:
-    """Frozen weights (test-time inference: only z has a gradient) and a frozen input."""
+    """Only the input needs a gradient (the weights are constants), and only the weight does."""
     x, w, b = _operands(600, 128, 128, seed=5)
     backend("onednn")
     xg = x.clone().requires_grad_()
@@ -130,6 +130,57 @@ def test_bad_backend_is_refused(backend) -> None:
 
 
 @needs_onednn
+def test_frozen_weights_computes_no_weight_gradient(backend, calls) -> None:
+    """Under ``frozen_weights`` (the ∇_z-only targets) the weights are detached: the graph has no path to them,
+    so no ∂W product runs, while ∂x is the same as without it."""
+    x, w, b = _operands(700, 128, 128, seed=6)
+    w.requires_grad_()
+    b.requires_grad_()
+    backend("onednn")
+    xs = [x.clone().requires_grad_() for _ in range(2)]
+    with dense.frozen_weights():
+        assert dense.weights_frozen()
+        y = dense.linear(xs[0], w, b)
+    assert not dense.weights_frozen()
+    y_free = dense.linear(xs[1], w, b)
+    assert calls["onednn"] == 2
+
+    def reaches_weight(fn) -> bool:
+        return any(getattr(f, "variable", None) is w for f, _ in fn.next_functions if f is not None)
+
+    assert not reaches_weight(y.grad_fn) and reaches_weight(y_free.grad_fn)
+    (gx,) = torch.autograd.grad(y.square().sum(), xs[0])
+    (gx_free,) = torch.autograd.grad(y_free.square().sum(), xs[1])
+    assert torch.equal(gx, gx_free) and w.grad is None
+
+
+@needs_onednn
+def test_forward_mode_ad_steps_aside(backend, calls) -> None:
+    """The kernel has no forward derivative: jvp and dual numbers go to F.linear (a correct tangent)."""
+    x, w, b = _operands(2028, 128, 128, seed=7)
+    t = torch.randn_like(x)
+    backend("onednn")
+    _, tangent = torch.func.jvp(lambda v: dense.linear(v, w, b), (x,), (t,))
+    torch.testing.assert_close(tangent, F.linear(t, w), rtol=1e-4, atol=1e-4)
+    import torch.autograd.forward_ad as fwad
+
+    with fwad.dual_level():
+        out = dense.linear(fwad.make_dual(x, t), w, b)
+        torch.testing.assert_close(fwad.unpack_dual(out).tangent, F.linear(t, w), rtol=1e-4, atol=1e-4)
+    assert calls["onednn"] == 0
+    dense.linear(x, w, b)
+    assert calls["onednn"] == 1
+
+
+def test_effective_backend_is_recorded(backend) -> None:
+    backend("blas")
+    assert dense.effective_linear_backend() == "blas"
+    if dense.onednn_available():
+        backend("onednn")
+        assert dense.effective_linear_backend() == "onednn"
+
+
+@needs_onednn
 def test_networks_agree_across_backends(backend) -> None:
     """MPN latents, decoder outputs and a weight gradient through oneDNN are as close to a float64 evaluation
     as the BLAS ones are (float32 rounding through 10 message-passing steps, not bit-identity)."""
@@ -154,7 +205,19 @@ def test_networks_agree_across_backends(backend) -> None:
     backend("blas")
     blas = run(torch.float32)
     backend("onednn")
-    ours = run(torch.float32)
+    n_calls = {"n": 0}
+    real = dense._pointwise
+
+    def counted(*args):
+        n_calls["n"] += 1
+        return real(*args)
+
+    dense._pointwise = counted
+    try:
+        ours = run(torch.float32)
+    finally:
+        dense._pointwise = real
+    assert n_calls["n"] > 20  # the oneDNN path was taken (forward and input gradients)
     for a, b, ref in zip(ours, blas, exact, strict=True):
         err, blas_err = (a - ref).abs().max().item(), (b - ref).abs().max().item()
         assert err <= 3 * blas_err, (err, blas_err, ref.abs().max().item())

@@ -99,7 +99,7 @@ def test_bad_backend_is_refused(backend) -> None:
 
 
 @needs_numba
-def test_mpn_prediction_matches_the_autograd_path(backend) -> None:
+def test_mpn_prediction_matches_the_autograd_path(backend, monkeypatch) -> None:
     """The same MPN with its compiled passes (no grad) and without (grad recorded) gives the same latents."""
     g = torch.Generator().manual_seed(3)
     n, e = 361, 2028
@@ -109,8 +109,20 @@ def test_mpn_prediction_matches_the_autograd_path(backend) -> None:
     mpn = MessagePassingNetwork(node_in=4, edge_in=3)
     with_grad = mpn(x, ea, ei).detach()
     backend("compiled")
+    counts = dict.fromkeys(("_gather_leaky_rows", "_residual_layer_norm_rows", "_concat_mean_rows"), 0)
+    real = {name: getattr(fused, name) for name in counts}
+
+    def counting(name):
+        def run(*args):
+            counts[name] += 1
+            return real[name](*args)
+        return run
+
+    for name in counts:
+        monkeypatch.setattr(fused, name, counting(name))
     with torch.inference_mode():
         compiled = mpn(x, ea, ei)
+    assert counts == {"_gather_leaky_rows": 10, "_residual_layer_norm_rows": 20, "_concat_mean_rows": 10}
     torch.testing.assert_close(compiled, with_grad, rtol=1e-4, atol=2e-5)
 
 
@@ -131,3 +143,29 @@ def test_concat_mean_is_bit_identical_and_isolated_nodes_get_zero(backend) -> No
     assert torch.equal(ours[-3:, h:], torch.zeros(3, h))
     backend("torch")
     assert fused.concat_mean_compiled(hs, es, dst, inv) is None
+
+
+@needs_numba
+def test_compiled_passes_refuse_bad_indices_and_shapes(backend) -> None:
+    """The compiled loops do not check bounds; the wrappers refuse what the torch ops would, before writing."""
+    backend("compiled")
+    p, pre = torch.zeros(3, 8), torch.zeros(2, 8)
+    with torch.no_grad():
+        for bad in ([0, 5], [0, -1]):
+            with pytest.raises(IndexError, match="src out of range for 3 rows"):
+                fused.edge_preactivation(pre, p, p, torch.tensor(bad), torch.tensor([0, 1]), 0.01)
+            with pytest.raises(IndexError, match="dst out of range"):
+                fused.concat_mean_compiled(p, pre, torch.tensor(bad), torch.ones(3))
+        with pytest.raises(ValueError, match="must be \\[N, 8\\]"):
+            fused.edge_preactivation(pre, torch.zeros(3, 4), torch.zeros(3, 4), torch.tensor([0, 1]),
+                                     torch.tensor([0, 1]), 0.01)
+        with pytest.raises(TypeError, match="1-D LongTensor"):
+            fused.edge_preactivation(pre, p, p, torch.tensor([0, 1], dtype=torch.int32), torch.tensor([0, 1]), 0.01)
+    assert torch.equal(pre, torch.zeros(2, 8))  # nothing written
+
+
+@needs_numba
+def test_warm_up_leaves_the_backend(backend) -> None:
+    backend("torch")
+    fused.warm_up()
+    assert fused.fused_backend() == "torch" and fused.effective_fused_backend() == "torch"

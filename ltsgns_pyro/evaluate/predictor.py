@@ -27,6 +27,7 @@ import torch
 
 from inference import CallableTarget, GMMGuide, SemtruxConfig
 from ltsgns_pyro.model import LTSGNS
+from ltsgns_pyro.nn import dense, fused
 from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskBatch, apply_prescribed
 
@@ -90,7 +91,8 @@ def fast_target(model: LTSGNS, batch: TaskBatch, sigma: float, encoding: object 
 
     def log_p_tilde(z: torch.Tensor) -> torch.Tensor:
         zz = z.to(device=p.device, dtype=p.dtype)
-        return (prior.log_prob(zz) + model.log_likelihood(batch, zz, enc, sigma)).cpu()
+        with dense.frozen_weights():  # ∇_z only: no weight gradient is computed (nn/dense.py)
+            return (prior.log_prob(zz) + model.log_likelihood(batch, zz, enc, sigma)).cpu()
 
     return CallableTarget(log_p_tilde, sample_chunk=target_sample_chunk(batch))
 
@@ -145,6 +147,7 @@ class LTSGNSPredictor:
         self.guide = GMMGuide(model, num_tasks=num_tasks, config=config, seed=seed)
         self.iters, self.sigma, self.calibration_samples, self.seed = iters, sigma, calibration_samples, seed
         self.prediction_dtype = prediction_dtype
+        fused.warm_up()  # the compiled passes' one-off load stays out of the first task's timing
 
     def infer(self, batch: TaskBatch) -> float:
         """Fresh rows from the prior and ``iters`` SEMTRUX iterations; returns the wall time."""

@@ -5,24 +5,33 @@ the core has AVX-512: a ``[2028, 128] x [128, 128]`` product ran at 98 GFLOP/s o
 207 GFLOP/s through oneDNN's inner product (``torch.ops.mkldnn._linear_pointwise``), which picks its kernel
 from the instruction set and not the vendor. Both are float32 with float32 accumulation: the results agree to
 float32 rounding (bit-identical for the 128-wide products measured, a few ulp of the output's scale for
-wider ones), but not always bit for bit, so the choice is a switch (:func:`set_linear_backend`) and the
-default picks oneDNN only where it was measured faster.
+wider ones), but not always bit for bit, so the choice is a switch (:func:`set_linear_backend`). ``"auto"``
+takes oneDNN on every CPU where PyTorch dispatches AVX-512 kernels (measured on AMD Zen 5 only; on Intel
+CPUs MKL has AVX-512 kernels of its own and the two should be close).
 
 :func:`linear` uses oneDNN when all of these hold, else ``F.linear``:
 
-* backend ``"onednn"``, or ``"auto"`` on a CPU whose PyTorch capability is ``AVX512`` (or better);
-* ``x`` and ``W`` are float32 CPU tensors, autocast is off (it has its own lower-precision kernels);
+* backend ``"onednn"``, or ``"auto"`` on a CPU whose PyTorch capability is ``AVX512``;
+* ``x`` and ``W`` are float32 CPU tensors, autocast is off (it has its own lower-precision kernels), and no
+  forward-mode AD or ``torch.func`` transform is active (the kernel has no forward derivative);
 * the product is big enough that oneDNN's fixed cost (≈ 12 µs per call) is paid back: the contraction
   has ``K ≥ 32`` and ``rows · K · N ≥ 2¹⁹`` (smaller ones — the z projections, the raw-feature
   embeddings — stay on BLAS, where they are faster).
 
 Gradients: with autograd recording, :class:`_OneDNNLinear` computes ``∂x = ∂y W`` with oneDNN as well and
 ``∂W = ∂yᵀ x``, ``∂b = Σ ∂y`` with BLAS (a ``[N, rows] x [rows, K]`` product that BLAS runs well and a
-transposed copy for oneDNN would not repay). Deterministic for a fixed thread count, like the BLAS path.
+transposed copy for oneDNN would not repay); first derivatives only (a double backward raises). A custom
+function cannot tell which of its inputs ``autograd.grad(..., inputs=z)`` asks for, so a target that needs
+only ∇_z evaluates the network under :func:`frozen_weights`, which hands the layers detached weights:
+no ``∂W`` is computed there (BLAS's ``addmm`` skips it by itself). Deterministic for a fixed thread count,
+like the BLAS path.
 """
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Literal
 
 import torch
@@ -53,13 +62,60 @@ def linear_backend() -> LinearBackend:
     return _backend
 
 
+def effective_linear_backend() -> str:
+    """What :func:`linear` uses for large float32 CPU products here: ``"onednn"`` or ``"blas"`` (for records)."""
+    return "onednn" if _onednn_wanted() else "blas"
+
+
 def onednn_available() -> bool:
     """Whether this PyTorch build has oneDNN and its ``_linear_pointwise`` kernel."""
     return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 
 
 def _avx512() -> bool:
-    return torch.backends.cpu.get_cpu_capability() in ("AVX512", "AMX")
+    return torch.backends.cpu.get_cpu_capability() == "AVX512"
+
+
+def _autocast_on() -> bool:
+    try:
+        return torch.is_autocast_enabled("cpu")
+    except TypeError:  # torch < 2.4: no device argument
+        return torch.is_autocast_cpu_enabled()
+
+
+def _forward_ad_level() -> int:
+    fwad = torch.autograd.forward_ad
+    return getattr(fwad, "_current_level", -1)
+
+
+def transformed(*tensors: torch.Tensor) -> bool:
+    """Whether forward-mode AD or a ``torch.func`` transform is active for these tensors (then the compiled and
+    oneDNN paths of ``ltsgns_pyro.nn``, which only have first-order reverse derivatives, step aside)."""
+    if _forward_ad_level() >= 0:
+        return True
+    wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
+    return wrapped is not None and any(wrapped(t) for t in tensors)
+
+
+_frozen = threading.local()
+
+
+@contextmanager
+def frozen_weights() -> Iterator[None]:
+    """Within this block :func:`linear` uses detached weights and biases: for targets whose gradient is taken
+    with respect to z only (SEMTRUX, ``autograd.grad(..., inputs=z)``). Gradients to the weights are zero
+    there by construction, so never compute a θ gradient inside it."""
+    before = getattr(_frozen, "on", False)
+    _frozen.on = True
+    try:
+        yield
+    finally:
+        _frozen.on = before
+
+
+def weights_frozen() -> bool:
+    """Whether the caller is inside :func:`frozen_weights`."""
+    return getattr(_frozen, "on", False)
 
 
 _AUTO: bool | None = None  # "auto" decision, computed once
@@ -79,10 +135,10 @@ def _onednn_wanted() -> bool:
 def _applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
     if x.dtype != torch.float32 or weight.dtype != torch.float32 or x.device.type != "cpu":
         return False
-    if weight.device.type != "cpu" or torch.is_autocast_enabled("cpu"):
+    if weight.device.type != "cpu" or _autocast_on():
         return False
     n, k = weight.shape
-    return k >= MIN_K and x.numel() * n >= MIN_WORK and _onednn_wanted()
+    return k >= MIN_K and x.numel() * n >= MIN_WORK and _onednn_wanted() and not transformed(x, weight)
 
 
 def _pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -121,6 +177,9 @@ class _OneDNNLinear(torch.autograd.Function):
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """``x [..., K] Wᵀ [K, N] + b [N] -> [..., N]``: ``F.linear``, with oneDNN where the module docstring says."""
+    if weights_frozen():
+        weight = weight.detach()
+        bias = bias.detach() if bias is not None else None
     if not _applies(x, weight):
         return F.linear(x, weight, bias)
     if torch.is_grad_enabled() and (

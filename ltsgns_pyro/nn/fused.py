@@ -27,6 +27,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ltsgns_pyro.nn.dense import transformed
+
 FusedBackend = Literal["auto", "compiled", "torch"]
 _BACKENDS = ("auto", "compiled", "torch")
 _backend: FusedBackend = "auto"
@@ -108,6 +110,11 @@ def set_fused_backend(backend: FusedBackend) -> None:
     _backend = backend
 
 
+def effective_fused_backend() -> str:
+    """What the passes use outside autograd on float32 CPU tensors here: ``"compiled"`` or ``"torch"``."""
+    return "torch" if _backend == "torch" or numba is None else "compiled"
+
+
 def fused_backend() -> FusedBackend:
     """The backend set by :func:`set_fused_backend` (``"auto"`` unless changed)."""
     return _backend
@@ -123,7 +130,15 @@ def _applies(*tensors: torch.Tensor) -> bool:
         return False
     if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in tensors):
         return False
-    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)) and not transformed(*tensors)
+
+
+def _check_index(index: torch.Tensor, size: int, name: str) -> None:
+    """The compiled loops do not check bounds: refuse what the torch ops would refuse, before any write."""
+    if index.dtype != torch.long or index.dim() != 1:
+        raise TypeError(f"{name} must be a 1-D LongTensor, got {index.dtype} of shape {tuple(index.shape)}")
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
+        raise IndexError(f"{name} out of range for {size} rows")
 
 
 def edge_preactivation(
@@ -131,7 +146,13 @@ def edge_preactivation(
     negative_slope: float,
 ) -> torch.Tensor:
     """``LeakyReLU(pre + p_src[src] + p_dst[dst])`` for ``pre [E, H]``, ``p_* [N, H]``; may overwrite ``pre``."""
-    if _applies(pre, p_src, p_dst) and pre.dim() == 2 and pre.is_contiguous() and src.dtype == torch.long:
+    if _applies(pre, p_src, p_dst) and pre.dim() == 2 and pre.is_contiguous():
+        if p_src.dim() != 2 or p_src.shape != p_dst.shape or p_src.shape[1] != pre.shape[1]:
+            raise ValueError(f"p_src {tuple(p_src.shape)} and p_dst {tuple(p_dst.shape)} must be [N, {pre.shape[1]}]")
+        if src.shape != dst.shape or src.shape[0] != pre.shape[0]:
+            raise ValueError(f"src {tuple(src.shape)} and dst {tuple(dst.shape)} must be [{pre.shape[0]}]")
+        _check_index(src, p_src.shape[0], "src")
+        _check_index(dst, p_src.shape[0], "dst")
         _gather_leaky_rows(_np(pre), _np(p_src), _np(p_dst),  # strided views are fine here
                            _np(src.contiguous()), _np(dst.contiguous()), np.float32(negative_slope))
         return pre
@@ -159,8 +180,29 @@ def concat_mean_compiled(
     where the pass does not apply (then the caller concatenates ``h`` with ``mpn.scatter_mean``)."""
     if not _applies(h, e, inv_count) or h.dim() != 2 or e.dim() != 2 or e.shape[1] != h.shape[1]:
         return None
-    if dst.dtype != torch.long or inv_count.shape != h.shape[:1]:
-        return None
+    if inv_count.shape != h.shape[:1] or dst.shape != e.shape[:1]:
+        raise ValueError(f"inv_count {tuple(inv_count.shape)} must be [{h.shape[0]}], dst {tuple(dst.shape)} "
+                         f"must be [{e.shape[0]}]")
+    _check_index(dst, h.shape[0], "dst")
     out = torch.empty(h.shape[0], 2 * h.shape[1], dtype=h.dtype)
     _concat_mean_rows(_np(h), _np(e), _np(dst), _np(inv_count), _np(out))
     return out
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the passes for the array types the MPN gives them, so that the first
+    prediction's timing does not include it (≈ 0.4 s with a warm cache, ≈ 1 s cold). A no-op without numba."""
+    if numba is None:
+        return
+    with torch.no_grad():
+        h, e = torch.zeros(3, 4), torch.zeros(5, 4)
+        idx = torch.zeros(5, dtype=torch.long)
+        norm = nn.LayerNorm(4)
+        before = _backend
+        set_fused_backend("compiled")
+        try:
+            concat_mean_compiled(h, e, idx, torch.ones(3))
+            edge_preactivation(e.clone(), h, h, idx, idx, 0.01)
+            residual_layer_norm(e, e, norm)
+        finally:
+            set_fused_backend(before)

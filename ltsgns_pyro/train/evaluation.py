@@ -32,6 +32,7 @@ from ltsgns_pyro.evaluate import (
     write_results,
 )
 from ltsgns_pyro.evaluate.figures import write_figures
+from ltsgns_pyro.nn import dense, fused
 from ltsgns_pyro.train.baseline_run import is_baseline_run
 from ltsgns_pyro.train.components import LTSGNS, TaskSet, build_model, load_tasks
 from ltsgns_pyro.train.config import DataConfig, RunConfig
@@ -118,7 +119,8 @@ def evaluate_run(
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval_{split}_{context_type}"
     meta = {"run": str(run_dir), "data": str(data_dir), "split": split, "context_type": context_type,
             "iters": e.iters, "samples": e.samples, "checkpoint_step": step, "method": method,
-            "prediction_dtype": prediction_dtype}
+            "prediction_dtype": prediction_dtype,
+            "kernels": {"linear": dense.effective_linear_backend(), "fused": fused.effective_fused_backend()}}
     write_results(result, out, meta)
     write_figures(result, out, method=method)
     return result
