@@ -64,6 +64,15 @@ def check_prodmp(ns: dict, out: str, path: Path) -> None:
     assert torch.allclose(ns["p"].phi_grid.amax(0), torch.ones(10, dtype=torch.float64))
 
 
+def check_kernels(ns: dict, out: str, path: Path) -> None:
+    from ltsgns_pyro.nn import dense, fused
+
+    first, diff = out.strip().splitlines()
+    assert first == f"{dense.effective_linear_backend()} {fused.effective_fused_backend()}"
+    assert 0 <= float(diff) < 1e-4 and ns["h"].shape == (50, 128)
+    assert dense.linear_backend() == "auto" and fused.fused_backend() == "auto"  # switched back
+
+
 def check_half_space(ns: dict, out: str, path: Path) -> None:
     assert (ns["guide"].moments()[0][:, 0] > 0).all()
 
@@ -108,6 +117,7 @@ CHECKS: list[tuple[str, Callable[[dict, str, Path], None]]] = [
     ("build_plate_scene", check_scene),
     ("Predictive(model, guide=guide, num_samples=3)", check_model),
     ("rk4_prodmp(p,", check_prodmp),
+    ("effective_linear_backend()", check_kernels),
     ("def half_space", check_half_space),
     ("def model(x, y)", check_regression),
     ("from inference import compare", check_compare),
