@@ -12,6 +12,7 @@ import math
 
 import torch
 
+from ltsgns_pyro.nearest import chamfer_terms as nearest_chamfer_terms
 from ltsgns_pyro.nearest import compiled_applies, nearest_both_ways, nearest_both_ways_sampled
 
 
@@ -64,8 +65,11 @@ def chamfer_distance(pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor
     if mask is not None and bool(mask.all()):
         mask = None
     idx_pc, idx_cp, d2_cp = _nearest(pred, cloud, mask)
-    pred_to_cloud = (pred - _gather(cloud, idx_pc)).square().sum(-1)  # [*lead, P1]
-    cloud_to_pred = _cloud_to_pred(pred, cloud, idx_cp, d2_cp, mask)  # [*lead]: sum over the real points
+    if compiled_applies(pred) and cloud.shape[-2] and pred.shape[-2]:
+        pred_to_cloud, cloud_to_pred = _compiled_terms(pred, cloud, mask, idx_pc, idx_cp, d2_cp)
+    else:
+        pred_to_cloud = (pred - _gather(cloud, idx_pc)).square().sum(-1)  # [*lead, P1]
+        cloud_to_pred = _cloud_to_pred(pred, cloud, idx_cp, d2_cp, mask)  # [*lead]: sum over the real points
     if mask is None:
         return pred_to_cloud.mean(-1) + cloud_to_pred / cloud.shape[-2]
     count = mask.sum(-1)
@@ -101,6 +105,25 @@ def _cloud_to_pred(
         U = torch.zeros_like(p).scatter_add_(-2, idx.unsqueeze(-1).expand(u.shape), u)
     delta = pred - pred.detach()
     return value + (n * delta.square().sum(-1) - 2 * (delta * U).sum(-1)).sum(-1)
+
+
+def _compiled_terms(
+    pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None, idx_pc: torch.Tensor, idx_cp: torch.Tensor,
+    d2_cp: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two terms of :func:`chamfer_distance` from :func:`~ltsgns_pyro.nearest.chamfer_terms` (one compiled
+    pass for ``v = p − c_idx``, ``n`` and ``U``): the same values, and through ``δ = pred − pred.detach()`` the
+    same first and second derivatives, as the gather / scatter form (:func:`_cloud_to_pred`), with
+    ``|p_j − c_idx(j)|² = |v_j + δ_j|²``."""
+    v, n, U = nearest_chamfer_terms(pred, cloud, mask, idx_pc, idx_cp)
+    real = None if mask is None else mask.to(torch.bool).expand(d2_cp.shape)
+    zero = torch.zeros((), dtype=d2_cp.dtype, device=d2_cp.device)
+    value = (d2_cp if real is None else torch.where(real, d2_cp, zero)).sum(-1)
+    if not pred.requires_grad:
+        return v.square().sum(-1), value
+    delta = pred - pred.detach()
+    pred_to_cloud = (v + delta).square().sum(-1)
+    return pred_to_cloud, value + (n * delta.square().sum(-1) - 2 * (delta * U).sum(-1)).sum(-1)
 
 
 def chamfer_log_factor(

@@ -78,6 +78,55 @@ def _compiled_kernel() -> Callable[..., None] | None:
     return nearest_kernel
 
 
+@functools.cache
+def _compiled_terms() -> Callable[..., None] | None:
+    """:func:`ltsgns_pyro.nearest_kernel.chamfer_terms`, or None where numba cannot be imported."""
+    try:
+        from ltsgns_pyro.nearest_kernel import chamfer_terms
+    except ImportError:
+        return None
+    return chamfer_terms
+
+
+def chamfer_terms(
+    pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None, idx_pc: torch.Tensor, idx_cp: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """From :func:`nearest_both_ways`'s indices, without gradient: ``v = pred − cloud[idx_pc]`` ``[*lead, P1, D]``,
+    and per predicted point the count ``n [*lead, P1]`` of real cloud points whose nearest it is and
+    ``U = Σ (c_q − p_j)`` over them ``[*lead, P1, D]`` (the Chamfer's value and gradient terms, SPEC §5).
+    Compiled (one pass); only where :func:`compiled_applies`."""
+    kernel = _compiled_terms()
+    if kernel is None or not compiled_applies(pred):
+        raise ValueError(f"chamfer_terms: needs numba and float32/float64 CPU tensors, got {pred.dtype} on "
+                         f"{pred.device}")
+    lead = torch.broadcast_shapes(pred.shape[:-2], cloud.shape[:-2])
+    P1, D = pred.shape[-2:]
+    P2 = cloud.shape[-2]
+    nf = math.prod(lead)
+    v = torch.empty(nf, P1, D, dtype=pred.dtype)
+    n = torch.empty(nf, P1, dtype=pred.dtype)
+    U = torch.empty(nf, P1, D, dtype=pred.dtype)
+    if nf and P1:
+        with torch.no_grad():
+            p = pred.detach().reshape(-1, P1, D).contiguous()
+            c = cloud.detach().reshape(-1, P2, D).to(p.dtype).contiguous()
+            if mask is None:
+                real = torch.ones(c.shape[0], P2, dtype=torch.bool)
+            else:
+                real = mask.to(torch.bool).expand(*cloud.shape[:-1]).reshape(-1, P2).contiguous()
+            rows_p = _row_map(pred.shape[:-2], lead).contiguous()
+            rows_c = _row_map(cloud.shape[:-2], lead).contiguous()
+            if P2 == 0:
+                raise ValueError("chamfer_terms: the cloud has no points")
+            for name, idx, size in (("idx_pc", idx_pc, P2), ("idx_cp", idx_cp, P1)):
+                if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= size):
+                    raise IndexError(f"chamfer_terms: {name} out of range for {size} points")
+            kernel(p.numpy(), c.numpy(), rows_p.numpy(), rows_c.numpy(), real.numpy(),
+                   idx_pc.reshape(nf, P1).contiguous().numpy(), idx_cp.reshape(nf, P2).contiguous().numpy(),
+                   v.numpy(), n.numpy(), U.numpy())
+    return v.reshape(*lead, P1, D), n.reshape(*lead, P1), U.reshape(*lead, P1, D)
+
+
 def compiled_applies(pred: torch.Tensor) -> bool:
     """Whether :mod:`ltsgns_pyro.nearest_kernel` can search for ``pred [..., P1, D]``: float32/float64 CPU
     tensors with ``D > 0``, and numba importable."""

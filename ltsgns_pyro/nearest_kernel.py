@@ -217,3 +217,45 @@ def nearest_kernel(
                             if tr[j] < colbest[j]:
                                 colbest[j] = tr[j]
                                 idx_pc[b, j] = q0 + r
+
+
+@njit
+def chamfer_terms(
+    p: np.ndarray,
+    c: np.ndarray,
+    rows_p: np.ndarray,
+    rows_c: np.ndarray,
+    real: np.ndarray,
+    idx_pc: np.ndarray,
+    idx_cp: np.ndarray,
+    v: np.ndarray,
+    cnt: np.ndarray,
+    u: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """The per-point quantities of the Chamfer value and gradient (``likelihood.chamfer_distance``) from the
+    search's indices, in one pass instead of two gathers and two scatters over the broadcast frames.
+
+    ``p [np, P1, D]`` / ``c [nc, P2, D]`` points (same dtype), frame ``b`` pairs ``p[rows_p[b]]`` with
+    ``c[rows_c[b]]``, ``real [nc, P2]``. Writes ``v [n, P1, D] = p_j − c_{idx_pc[j]}``, ``cnt [n, P1]`` the
+    number of real cloud points whose nearest predicted point is ``j`` and ``u [n, P1, D] = Σ_{q→j} (c_q − p_j)``
+    over them: the arithmetic of ``pred − gather(cloud)`` and of ``scatter_add_`` in cloud-point order.
+    """
+    n = rows_p.shape[0]
+    P1, D = p.shape[1], p.shape[2]
+    P2 = c.shape[1]
+    for b in range(n):
+        pb = p[rows_p[b]]
+        cb = c[rows_c[b]]
+        rb = real[rows_c[b]]
+        for j in range(P1):
+            k = idx_pc[b, j]
+            cnt[b, j] = 0.0
+            for d in range(D):
+                v[b, j, d] = pb[j, d] - cb[k, d]
+                u[b, j, d] = 0.0
+        for q in range(P2):
+            if rb[q]:
+                j = idx_cp[b, q]
+                cnt[b, j] += 1.0
+                for d in range(D):
+                    u[b, j, d] += cb[q, d] - pb[j, d]

@@ -207,3 +207,29 @@ def test_a_non_finite_sample_leaves_the_other_samples_chamfer_unchanged(bad, mas
     alone = chamfer_distance(pred[good], cloud, mask)
     assert torch.isfinite(alone).all()
     torch.testing.assert_close(together, alone, rtol=1e-13, atol=0)
+
+
+def test_compiled_terms_equal_the_gather_scatter_form(search) -> None:
+    """``chamfer_terms`` (one compiled pass) gives the gather/scatter form's values bit for bit and its gradient
+    to rounding, for samples broadcast against padded clouds (one frame without a real point)."""
+    if search == "torch":
+        pytest.skip("the compiled pass only")
+    import ltsgns_pyro.likelihood as lk
+
+    g = torch.Generator().manual_seed(11)
+    pred = torch.randn(6, 2, 3, 40, 2, generator=g, dtype=torch.float64).requires_grad_()
+    cloud = torch.randn(2, 3, 55, 2, generator=g, dtype=torch.float64)
+    mask = torch.rand(2, 3, 55, generator=g) > 0.3
+    mask[1, 2] = False
+    idx_pc, idx_cp, d2_cp = nearest_both_ways(pred, cloud, mask)
+    a1, a2 = lk._compiled_terms(pred, cloud, mask, idx_pc, idx_cp, d2_cp)
+    b1 = (pred - lk._gather(cloud, idx_pc)).square().sum(-1)
+    b2 = lk._cloud_to_pred(pred, cloud, idx_cp, d2_cp, mask)
+    assert torch.equal(a1.detach(), b1.detach()) and torch.equal(a2.detach(), b2.detach())
+    w1, w2 = torch.randn(a1.shape, generator=g, dtype=torch.float64), torch.randn(a2.shape, generator=g,
+                                                                                   dtype=torch.float64)
+    (ga,) = torch.autograd.grad((a1 * w1).sum() + (a2 * w2).sum(), pred)
+    (gb,) = torch.autograd.grad((b1 * w1).sum() + (b2 * w2).sum(), pred)
+    torch.testing.assert_close(ga, gb, rtol=1e-12, atol=1e-12)
+    with pytest.raises(IndexError, match="idx_cp out of range"):
+        lk.nearest_chamfer_terms(pred, cloud, mask, idx_pc, idx_cp + 40)
