@@ -78,6 +78,26 @@ def _compiled_kernel() -> Callable[..., None] | None:
     return nearest_kernel
 
 
+def _compiled_frames(
+    pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None, lead: torch.Size, planes: bool
+) -> tuple[torch.Tensor, ...]:
+    """The compiled loops' inputs: points ``[rows, P, D]`` (``planes``: coordinate planes ``[rows, D, P]``) of
+    ``pred`` and of ``cloud`` (in pred's dtype), each frame's row of both, and ``real [cloud rows, P2]``."""
+    P1, D = pred.shape[-2:]
+    P2 = cloud.shape[-2]
+    p = pred.detach().reshape(-1, P1, D)
+    c = cloud.detach().reshape(-1, P2, D).to(p.dtype)
+    if planes:
+        p, c = p.transpose(1, 2), c.transpose(1, 2)
+    if mask is None:
+        real = torch.ones(c.shape[0], P2, dtype=torch.bool)
+    else:
+        real = mask.to(torch.bool).expand(*cloud.shape[:-1]).reshape(-1, P2).contiguous()
+    rows_p = _row_map(pred.shape[:-2], lead).contiguous()
+    rows_c = _row_map(cloud.shape[:-2], lead).contiguous()
+    return p.contiguous(), c.contiguous(), rows_p, rows_c, real
+
+
 @functools.cache
 def _compiled_terms() -> Callable[..., None] | None:
     """:func:`ltsgns_pyro.nearest_kernel.chamfer_terms`, or None where numba cannot be imported."""
@@ -108,14 +128,7 @@ def chamfer_terms(
     U = torch.empty(nf, P1, D, dtype=pred.dtype)
     if nf and P1:
         with torch.no_grad():
-            p = pred.detach().reshape(-1, P1, D).contiguous()
-            c = cloud.detach().reshape(-1, P2, D).to(p.dtype).contiguous()
-            if mask is None:
-                real = torch.ones(c.shape[0], P2, dtype=torch.bool)
-            else:
-                real = mask.to(torch.bool).expand(*cloud.shape[:-1]).reshape(-1, P2).contiguous()
-            rows_p = _row_map(pred.shape[:-2], lead).contiguous()
-            rows_c = _row_map(cloud.shape[:-2], lead).contiguous()
+            p, c, rows_p, rows_c, real = _compiled_frames(pred, cloud, mask, lead, planes=False)
             if P2 == 0:
                 raise ValueError("chamfer_terms: the cloud has no points")
             for name, idx, size in (("idx_pc", idx_pc, P2), ("idx_cp", idx_cp, P1)):
@@ -178,14 +191,7 @@ def nearest_both_ways(
     if compiled and backend != "torch":
         nearest_kernel = _compiled_kernel()
         with torch.no_grad():
-            p = pred.detach().reshape(-1, P1, D).transpose(1, 2).contiguous()
-            c = cloud.detach().reshape(-1, P2, D).to(p.dtype).transpose(1, 2).contiguous()
-            if mask is None:
-                real = torch.ones(c.shape[0], P2, dtype=torch.bool)
-            else:
-                real = mask.to(torch.bool).expand(*cloud.shape[:-1]).reshape(-1, P2).contiguous()
-            rows_p = _row_map(pred.shape[:-2], lead).contiguous()
-            rows_c = _row_map(cloud.shape[:-2], lead).contiguous()
+            p, c, rows_p, rows_c, real = _compiled_frames(pred, cloud, mask, lead, planes=True)
             nearest_kernel(p.numpy(), c.numpy(), rows_p.numpy(), rows_c.numpy(), real.numpy(), idx_pc.numpy(),
                            idx_cp.numpy(), d2_cp.numpy(), P2 > P1)  # inner loop over the longer axis
         return idx_pc.reshape(*lead, P1), idx_cp.reshape(*lead, P2), d2_cp.reshape(*lead, P2)

@@ -220,18 +220,9 @@ def nearest_kernel(
 
 
 @njit
-def chamfer_terms(
-    p: np.ndarray,
-    c: np.ndarray,
-    rows_p: np.ndarray,
-    rows_c: np.ndarray,
-    real: np.ndarray,
-    idx_pc: np.ndarray,
-    idx_cp: np.ndarray,
-    v: np.ndarray,
-    cnt: np.ndarray,
-    u: np.ndarray,
-) -> None:  # pragma: no cover - compiled
+def chamfer_terms(p: np.ndarray, c: np.ndarray, rows_p: np.ndarray, rows_c: np.ndarray, real: np.ndarray,
+                  idx_pc: np.ndarray, idx_cp: np.ndarray, v: np.ndarray, cnt: np.ndarray,
+                  u: np.ndarray) -> None:  # pragma: no cover - compiled
     """The per-point quantities of the Chamfer value and gradient (``likelihood.chamfer_distance``) from the
     search's indices, in one pass instead of two gathers and two scatters over the broadcast frames.
 
