@@ -29,7 +29,7 @@ import torch  # noqa: E402
 from ltsgns_pyro.data.hdf5 import Normalization  # noqa: E402
 from ltsgns_pyro.graph import AnchorGraphBuilder, batch_graphs  # noqa: E402
 from ltsgns_pyro.model import LTSGNS, ModelConfig  # noqa: E402
-from ltsgns_pyro.nn import MessagePassingNetwork, ProDMP, rk4_prodmp  # noqa: E402
+from ltsgns_pyro.nn import MessagePassingNetwork, ProDMP, dense, rk4_prodmp  # noqa: E402
 from ltsgns_pyro.scenes import generate_plate, generate_tissue  # noqa: E402
 from ltsgns_pyro.tasks import TaskSet  # noqa: E402
 
@@ -105,7 +105,13 @@ def cache_speedup(trajs, samples: int, context: int) -> float:
         else:
             for i in range(samples):
                 z = zs[i]
-                lp = f(z) if f is not None else prior.log_prob(z) + model.log_likelihood(batch, z)
+                if f is not None:
+                    lp = f(z)
+                else:  # what the target does, the encoder included every time
+                    with torch.no_grad():
+                        enc = model.encode(batch)
+                    with dense.frozen_weights():
+                        lp = prior.log_prob(z) + model.log_likelihood(batch, z, enc)
                 (grad,) = torch.autograd.grad(lp.sum(), z)
         assert torch.isfinite(grad).all()
         return time.perf_counter() - t0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import torch
+from torch.autograd import forward_ad
 
 from ltsgns_pyro.nearest import chamfer_terms as nearest_chamfer_terms
 from ltsgns_pyro.nearest import compiled_applies, nearest_both_ways, nearest_both_ways_sampled
@@ -21,6 +22,11 @@ def gaussian_log_likelihood(pred: torch.Tensor, target: torch.Tensor, sigma: flo
     r = (pred - target) / sigma
     const = -math.log(sigma) - 0.5 * math.log(2 * math.pi)
     return (-0.5 * r.square() + const).sum(dim=(-1, -2, -3))
+
+
+def _differentiated(pred: torch.Tensor) -> bool:
+    """Whether derivatives of ``pred`` are being taken: reverse mode (``requires_grad``) or a forward-mode tangent."""
+    return pred.requires_grad or forward_ad.unpack_dual(pred).tangent is not None
 
 
 def _gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -93,7 +99,7 @@ def _cloud_to_pred(
     real = None if mask is None else mask.to(torch.bool).expand(d2.shape)
     zero = torch.zeros((), dtype=d2.dtype, device=d2.device)
     value = (d2 if real is None else torch.where(real, d2, zero)).sum(-1)
-    if not pred.requires_grad:
+    if not _differentiated(pred):
         return value
     with torch.no_grad():
         p = pred.detach().expand(*idx.shape[:-1], *pred.shape[-2:])
@@ -119,7 +125,7 @@ def _compiled_terms(
     real = None if mask is None else mask.to(torch.bool).expand(d2_cp.shape)
     zero = torch.zeros((), dtype=d2_cp.dtype, device=d2_cp.device)
     value = (d2_cp if real is None else torch.where(real, d2_cp, zero)).sum(-1)
-    if not pred.requires_grad:
+    if not _differentiated(pred):
         return v.square().sum(-1), value
     delta = pred - pred.detach()
     pred_to_cloud = (v + delta).square().sum(-1)
@@ -131,3 +137,12 @@ def chamfer_log_factor(
 ) -> torch.Tensor:
     """``-½ Σ_c Chamfer(pred_c, cloud_c) / σ²``: pred ``[..., C, P1, D]``, clouds ``[B?, C, P2, D]`` -> ``[...]``."""
     return -0.5 * chamfer_distance(pred, clouds, mask).sum(-1) / sigma**2
+
+
+def warm_up(dtype: torch.dtype = torch.float32, dim: int = 2) -> None:
+    """Load the compiled search and Chamfer passes (numba) for ``dtype`` points, so that a first timed point-cloud
+    evaluation does not include it; a no-op where they do not apply. Changes no state."""
+    pred = torch.zeros(1, 3, dim, dtype=dtype, requires_grad=True)
+    if compiled_applies(pred):
+        for n in (2, 5):  # both loop orders of the search (the longer axis inner)
+            chamfer_distance(pred, torch.ones(1, n, dim, dtype=dtype)).sum().backward()

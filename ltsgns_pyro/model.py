@@ -304,12 +304,14 @@ class LTSGNS(PyroModule):
 
         The fast path for inference: the returned callable reuses one :class:`Encoding` for every call. Its
         values are per task and unscaled (no ``N / B`` factor: that belongs to the ELBO of the plate). Use it
-        with ``GMMGuide.update(target=..., task_ids=batch.task_ids)``. Model parameters are not detached;
-        differentiate with ``torch.autograd.grad(..., inputs=z)`` so no parameter accumulates ``.grad``; the layers run
-        under :func:`~ltsgns_pyro.nn.dense.frozen_weights` (their weights detached), so θ gets no gradient through it.
+        with ``GMMGuide.update(target=..., task_ids=batch.task_ids)``. It is a function of z alone: the encoder
+        runs once without gradient and the decoder's layers under :func:`~ltsgns_pyro.nn.dense.frozen_weights`
+        (detached weights), so no θ gradient flows through it and only ∇_z costs anything (take it with
+        ``torch.autograd.grad(..., inputs=z)``); for a θ loss use the model itself (``Trace_ELBO``).
         """
         batch.check_compatible(self.spec.dim, self.dtype)
-        encoding = self.encode(batch) if batch.context_size else None
+        with torch.no_grad():  # ∇_z only: the encoding is a constant of the target
+            encoding = self.encode(batch) if batch.context_size else None
         prior = self.prior()
 
         def log_p_tilde(z: torch.Tensor) -> torch.Tensor:

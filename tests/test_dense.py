@@ -149,9 +149,11 @@ def test_frozen_weights_computes_no_weight_gradient(backend, calls) -> None:
         return any(getattr(f, "variable", None) is w for f, _ in fn.next_functions if f is not None)
 
     assert not reaches_weight(y.grad_fn) and reaches_weight(y_free.grad_fn)
-    (gx,) = torch.autograd.grad(y.square().sum(), xs[0])
-    (gx_free,) = torch.autograd.grad(y_free.square().sum(), xs[1])
-    assert torch.equal(gx, gx_free) and w.grad is None
+    y.square().sum().backward()  # backward() fills every reachable leaf's .grad: not the frozen weight
+    assert w.grad is None and b.grad is None
+    y_free.square().sum().backward()
+    assert w.grad is not None and b.grad is not None
+    assert torch.equal(xs[0].grad, xs[1].grad)
 
 
 @needs_onednn
@@ -167,6 +169,10 @@ def test_forward_mode_ad_steps_aside(backend, calls) -> None:
     with fwad.dual_level():
         out = dense.linear(fwad.make_dual(x, t), w, b)
         torch.testing.assert_close(fwad.unpack_dual(out).tangent, F.linear(t, w), rtol=1e-4, atol=1e-4)
+    bs = torch.randn(3, 128)  # vmap over the bias only, with a weight that requires grad
+    wg = w.clone().requires_grad_()
+    out = torch.func.vmap(lambda bb: dense.linear(x, wg, bb))(bs)
+    torch.testing.assert_close(out, F.linear(x, w, None).detach() + bs[:, None], rtol=1e-4, atol=1e-4)
     assert calls["onednn"] == 0
     dense.linear(x, w, b)
     assert calls["onednn"] == 1

@@ -149,7 +149,7 @@ def test_concat_mean_is_bit_identical_and_isolated_nodes_get_zero(backend) -> No
 def test_compiled_passes_refuse_bad_indices_and_shapes(backend) -> None:
     """The compiled loops do not check bounds; the wrappers refuse what the torch ops would, before writing."""
     backend("compiled")
-    p, pre = torch.zeros(3, 8), torch.zeros(2, 8)
+    p, pre = torch.zeros(3, 8), torch.full((2, 8), 7.0)
     with torch.no_grad():
         for bad in ([0, 5], [0, -1]):
             with pytest.raises(IndexError, match="src out of range for 3 rows"):
@@ -159,9 +159,14 @@ def test_compiled_passes_refuse_bad_indices_and_shapes(backend) -> None:
         with pytest.raises(ValueError, match="must be \\[N, 8\\]"):
             fused.edge_preactivation(pre, torch.zeros(3, 4), torch.zeros(3, 4), torch.tensor([0, 1]),
                                      torch.tensor([0, 1]), 0.01)
-        with pytest.raises(TypeError, match="1-D LongTensor"):
-            fused.edge_preactivation(pre, p, p, torch.tensor([0, 1], dtype=torch.int32), torch.tensor([0, 1]), 0.01)
-    assert torch.equal(pre, torch.zeros(2, 8))  # nothing written
+        with pytest.raises(ValueError, match="dst \\(2, 1\\) must be \\[2\\]"):
+            fused.concat_mean_compiled(p, pre, torch.zeros(2, 1, dtype=torch.long), torch.ones(3))
+    assert torch.equal(pre, torch.full((2, 8), 7.0))  # nothing written (a write would leave 0 or 0.07)
+    with torch.no_grad():  # int32 indices, which torch's ops accept: the torch ops, same answer
+        i32 = torch.tensor([0, 2], dtype=torch.int32)
+        ref = F.leaky_relu(pre + p[i32.long()] + p[i32.long()], 0.01)
+        assert torch.equal(fused.edge_preactivation(pre.clone(), p, p, i32, i32, 0.01), ref)
+        assert fused.concat_mean_compiled(p, pre, i32, torch.ones(3)) is None
 
 
 @needs_numba
@@ -169,3 +174,5 @@ def test_warm_up_leaves_the_backend(backend) -> None:
     backend("torch")
     fused.warm_up()
     assert fused.fused_backend() == "torch" and fused.effective_fused_backend() == "torch"
+    backend("auto")
+    assert fused.effective_fused_backend() == "compiled"

@@ -233,3 +233,22 @@ def test_compiled_terms_equal_the_gather_scatter_form(search) -> None:
     torch.testing.assert_close(ga, gb, rtol=1e-12, atol=1e-12)
     with pytest.raises(IndexError, match="idx_cp out of range"):
         lk.nearest_chamfer_terms(pred, cloud, mask, idx_pc, idx_cp + 40)
+
+
+def test_forward_mode_tangent_equals_the_reverse_mode_directional_derivative(search) -> None:
+    """A forward-mode tangent through the Chamfer (a dual ``pred``, no ``requires_grad``) is ∇·t, both paths."""
+    import torch.autograd.forward_ad as fwad
+
+    from ltsgns_pyro.likelihood import chamfer_distance
+
+    g = torch.Generator().manual_seed(12)
+    pred = torch.randn(3, 20, 2, generator=g, dtype=torch.float64)
+    cloud = torch.randn(3, 31, 2, generator=g, dtype=torch.float64)
+    t = torch.randn(pred.shape, generator=g, dtype=torch.float64)
+    p = pred.clone().requires_grad_()
+    (grad,) = torch.autograd.grad(chamfer_distance(p, cloud).sum(), p)
+    with fwad.dual_level():
+        out = chamfer_distance(fwad.make_dual(pred, t), cloud)
+        tangent = fwad.unpack_dual(out).tangent
+    assert tangent is not None
+    torch.testing.assert_close(tangent.sum(), (grad * t).sum(), rtol=1e-10, atol=1e-10)

@@ -26,6 +26,7 @@ from typing import Protocol
 import torch
 
 from inference import CallableTarget, GMMGuide, SemtruxConfig
+from ltsgns_pyro import likelihood
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.nn import dense, fused
 from ltsgns_pyro.seeding import Stream, stream_seed
@@ -147,7 +148,10 @@ class LTSGNSPredictor:
         self.guide = GMMGuide(model, num_tasks=num_tasks, config=config, seed=seed)
         self.iters, self.sigma, self.calibration_samples, self.seed = iters, sigma, calibration_samples, seed
         self.prediction_dtype = prediction_dtype
-        fused.warm_up()  # the compiled passes' one-off load stays out of the first task's timing
+        # the compiled passes' one-off load stays out of the first task's timing
+        fused.warm_up()
+        p = next(model.parameters())
+        likelihood.warm_up(p.dtype, model.spec.dim)
 
     def infer(self, batch: TaskBatch) -> float:
         """Fresh rows from the prior and ``iters`` SEMTRUX iterations; returns the wall time."""

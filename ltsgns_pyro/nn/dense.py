@@ -83,18 +83,18 @@ def _autocast_on() -> bool:
         return torch.is_autocast_cpu_enabled()
 
 
-def _forward_ad_level() -> int:
-    fwad = torch.autograd.forward_ad
-    return getattr(fwad, "_current_level", -1)
-
-
-def transformed(*tensors: torch.Tensor) -> bool:
-    """Whether forward-mode AD or a ``torch.func`` transform is active for these tensors (then the compiled and
-    oneDNN paths of ``ltsgns_pyro.nn``, which only have first-order reverse derivatives, step aside)."""
-    if _forward_ad_level() >= 0:
+def transformed(*tensors: torch.Tensor | None) -> bool:
+    """Whether any of these tensors carries a forward-mode tangent or is wrapped by a ``torch.func`` transform
+    (then the compiled and oneDNN paths of ``ltsgns_pyro.nn``, which only have first-order reverse derivatives,
+    step aside)."""
+    ts = [t for t in tensors if t is not None]
+    if any(torch.autograd.forward_ad.unpack_dual(t).tangent is not None for t in ts):
+        return True
+    active = getattr(torch._C, "_are_functorch_transforms_active", None)
+    if active is not None and active():
         return True
     wrapped = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
-    return wrapped is not None and any(wrapped(t) for t in tensors)
+    return wrapped is not None and any(wrapped(t) for t in ts)
 
 
 _frozen = threading.local()
@@ -132,13 +132,13 @@ def _onednn_wanted() -> bool:
     return _AUTO
 
 
-def _applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
+def _applies(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> bool:
     if x.dtype != torch.float32 or weight.dtype != torch.float32 or x.device.type != "cpu":
         return False
     if weight.device.type != "cpu" or _autocast_on():
         return False
     n, k = weight.shape
-    return k >= MIN_K and x.numel() * n >= MIN_WORK and _onednn_wanted() and not transformed(x, weight)
+    return k >= MIN_K and x.numel() * n >= MIN_WORK and _onednn_wanted() and not transformed(x, weight, bias)
 
 
 def _pointwise(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -180,7 +180,7 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
     if weights_frozen():
         weight = weight.detach()
         bias = bias.detach() if bias is not None else None
-    if not _applies(x, weight):
+    if not _applies(x, weight, bias):
         return F.linear(x, weight, bias)
     if torch.is_grad_enabled() and (
         x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)

@@ -135,10 +135,16 @@ def _applies(*tensors: torch.Tensor) -> bool:
 
 def _check_index(index: torch.Tensor, size: int, name: str) -> None:
     """The compiled loops do not check bounds: refuse what the torch ops would refuse, before any write."""
-    if index.dtype != torch.long or index.dim() != 1:
-        raise TypeError(f"{name} must be a 1-D LongTensor, got {index.dtype} of shape {tuple(index.shape)}")
-    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
-        raise IndexError(f"{name} out of range for {size} rows")
+    if index.dim() != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {tuple(index.shape)}")
+    if index.numel():
+        lo, hi = torch.aminmax(index)
+        if int(lo) < 0 or int(hi) >= size:
+            raise IndexError(f"{name} out of range for {size} rows")
+
+
+def _long(*indices: torch.Tensor) -> bool:
+    return all(i.dtype == torch.long for i in indices)  # other index dtypes: the torch ops
 
 
 def edge_preactivation(
@@ -146,7 +152,7 @@ def edge_preactivation(
     negative_slope: float,
 ) -> torch.Tensor:
     """``LeakyReLU(pre + p_src[src] + p_dst[dst])`` for ``pre [E, H]``, ``p_* [N, H]``; may overwrite ``pre``."""
-    if _applies(pre, p_src, p_dst) and pre.dim() == 2 and pre.is_contiguous():
+    if _applies(pre, p_src, p_dst) and pre.dim() == 2 and pre.is_contiguous() and _long(src, dst):
         if p_src.dim() != 2 or p_src.shape != p_dst.shape or p_src.shape[1] != pre.shape[1]:
             raise ValueError(f"p_src {tuple(p_src.shape)} and p_dst {tuple(p_dst.shape)} must be [N, {pre.shape[1]}]")
         if src.shape != dst.shape or src.shape[0] != pre.shape[0]:
@@ -178,7 +184,7 @@ def concat_mean_compiled(
 ) -> torch.Tensor | None:
     """``[h, mean_{i->j} e_ij]`` -> ``[N, 2H]`` (the node MLP's input, MGN eq. 2) in one compiled pass, or None
     where the pass does not apply (then the caller concatenates ``h`` with ``mpn.scatter_mean``)."""
-    if not _applies(h, e, inv_count) or h.dim() != 2 or e.dim() != 2 or e.shape[1] != h.shape[1]:
+    if not _applies(h, e, inv_count) or h.dim() != 2 or e.dim() != 2 or e.shape[1] != h.shape[1] or not _long(dst):
         return None
     if inv_count.shape != h.shape[:1] or dst.shape != e.shape[:1]:
         raise ValueError(f"inv_count {tuple(inv_count.shape)} must be [{h.shape[0]}], dst {tuple(dst.shape)} "
@@ -191,18 +197,13 @@ def concat_mean_compiled(
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the passes for the array types the MPN gives them, so that the first
-    prediction's timing does not include it (≈ 0.4 s with a warm cache, ≈ 1 s cold). A no-op without numba."""
+    prediction's timing does not include it (≈ 0.4 s with a warm cache, ≈ 1 s cold). A no-op without numba;
+    changes no state (the kernels are called directly on scratch arrays)."""
     if numba is None:
         return
-    with torch.no_grad():
-        h, e = torch.zeros(3, 4), torch.zeros(5, 4)
-        idx = torch.zeros(5, dtype=torch.long)
-        norm = nn.LayerNorm(4)
-        before = _backend
-        set_fused_backend("compiled")
-        try:
-            concat_mean_compiled(h, e, idx, torch.ones(3))
-            edge_preactivation(e.clone(), h, h, idx, idx, 0.01)
-            residual_layer_norm(e, e, norm)
-        finally:
-            set_fused_backend(before)
+    f32 = np.float32
+    h, e, out = np.zeros((3, 4), f32), np.zeros((5, 4), f32), np.zeros((3, 8), f32)
+    idx = np.zeros(5, np.int64)
+    _concat_mean_rows(h, e, idx, np.ones(3, f32), out)
+    _gather_leaky_rows(e.copy(), h, h, idx, idx, f32(0.01))
+    _residual_layer_norm_rows(e, e, np.ones(4, f32), np.zeros(4, f32), f32(1e-5), e.copy())

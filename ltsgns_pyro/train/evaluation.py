@@ -17,6 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import torch
 from tqdm.auto import tqdm
 
 from ltsgns_pyro.baselines import TrainResult as BaselineTrainResult
@@ -59,6 +60,13 @@ def model_from_checkpoint(tasks: TaskSet, cfg: RunConfig, ck: dict[str, Any], de
     for p in model.parameters():
         p.requires_grad_(False)
     return model
+
+
+def _dtype_and_device(model: object) -> str:
+    """``"torch.float32 on cpu"`` for the module (or a trained baseline's ``.model``) the evaluation ran."""
+    module = model if isinstance(model, torch.nn.Module) else getattr(model, "model", None)
+    p = next(module.parameters(), None) if isinstance(module, torch.nn.Module) else None
+    return "unknown" if p is None else f"{p.dtype} on {p.device}"
 
 
 def evaluate_run(
@@ -120,7 +128,9 @@ def evaluate_run(
     meta = {"run": str(run_dir), "data": str(data_dir), "split": split, "context_type": context_type,
             "iters": e.iters, "samples": e.samples, "checkpoint_step": step, "method": method,
             "prediction_dtype": prediction_dtype,
-            "kernels": {"linear": dense.effective_linear_backend(), "fused": fused.effective_fused_backend()}}
+            "kernels": {"linear": dense.effective_linear_backend(), "fused": fused.effective_fused_backend(),
+                        "applies_to": "float32 CPU layers; other dtypes and devices use torch's own",
+                        "model": _dtype_and_device(model)}}
     write_results(result, out, meta)
     write_figures(result, out, method=method)
     return result
