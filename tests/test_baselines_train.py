@@ -33,6 +33,9 @@ def test_resume_is_bit_identical_to_an_uninterrupted_run(method, tmp_path):
     assert [h["loss"] for h in resumed.history] == [h["loss"] for h in straight.history]
     loaded = load_baseline(tmp_path)
     assert loaded.config == cfg and loaded.step == 6  # the resumed leg extended num_steps from 3 to 6
+    # every field in its place: the loss history is the run's, the CPU time a number of its own
+    assert loaded.history == resumed.history and loaded.cpu_s == pytest.approx(resumed.cpu_s)
+    assert loaded.wall_s == pytest.approx(resumed.wall_s) and isinstance(loaded.cpu_s, float)
     for a, b in zip(params(straight.model), params(loaded.model), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 

@@ -34,3 +34,26 @@ def test_coverage_of_a_gaussian_predictive_is_its_level():
     assert abs(cov - 0.9) < 4 * math.sqrt(0.09 / n)
     assert float(interval_coverage(draws, truth * 0, steps)) == 1.0
     assert float(interval_coverage(draws, truth * 0 + 10, steps)) == 0.0
+
+
+def test_interval_ranks_give_the_exact_nominal_coverage():
+    from ltsgns_pyro.evaluate.metrics import interval_ranks
+
+    assert interval_ranks(199) == (10, 190, 0.9)
+    j, k, nominal = interval_ranks(32)
+    assert (j, k) == (2, 31) and nominal == pytest.approx(29 / 33)
+    with pytest.raises(ValueError, match="too few"):
+        interval_ranks(8)
+
+
+@pytest.mark.parametrize("num_draws", [32, 199])
+def test_a_calibrated_predictor_scores_the_nominal_coverage_whatever_the_draw_count(num_draws):
+    # truth and draws from one distribution: the expected coverage is (k - j)/(S + 1), not the interpolated 0.85
+    from ltsgns_pyro.evaluate.metrics import interval_ranks
+
+    g = torch.Generator().manual_seed(1)
+    draws = torch.randn(num_draws, 2000, 2, 5, 1, generator=g, dtype=torch.float64)
+    truth = torch.randn(2000, 2, 5, 1, generator=g, dtype=torch.float64)
+    cov = float(interval_coverage(draws, truth, torch.arange(2)).mean())
+    nominal = interval_ranks(num_draws)[2]
+    assert abs(cov - nominal) < 4 * math.sqrt(nominal * (1 - nominal) / 2000)  # tasks independent, 5 nodes each

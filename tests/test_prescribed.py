@@ -242,8 +242,9 @@ def test_ltsgns_predictions_follow_the_recorded_path_and_are_unchanged_elsewhere
         assert float((raw - pos)[fixed].abs().max()) > 1e-3  # without the overwrite they would differ
     for d in out.draws:
         assert torch.equal(d[fixed], pos[fixed])
-    spread = out.draws.std(0)
-    assert float(spread[fixed].abs().max()) == 0.0 and float(spread[~fixed].min()) > 0.0
+    spread = out.draws.std(0)  # the latent draws: z's spread only; the evaluation adds the noise σ
+    assert float(spread[fixed].abs().max()) == 0.0 and float(spread[~fixed].max()) > 0.0
+    assert out.noise_sigma == pred.sigma > 0
 
 
 def test_mgn_mp_follows_the_recorded_path_and_mgn_rollouts_still_do():

@@ -35,7 +35,7 @@ MICRO = RunConfig(
         epochs=3, batches_per_epoch=3, lr=1e-3, z_samples=4, samples_per_component=4, validate_every=1, val_iters=2,
         checkpoint_every_steps=1,
     ),
-    eval=EvalConfig(iters=2, samples_per_component=4, contexts=(1, 3), samples=2, calibration_samples=4),
+    eval=EvalConfig(iters=2, samples_per_component=4, contexts=(1, 3), samples=2, calibration_samples=19),
 )
 
 

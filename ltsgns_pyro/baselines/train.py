@@ -166,7 +166,8 @@ def load_baseline(path: str | os.PathLike, device: torch.device | str = "cpu") -
     topology = Topology(int(t["dim"]), t["edges"].numpy(), t["collider_faces"].numpy())
     model = build_model(config, topology)
     model.load_state_dict(blob["model"])
-    return TrainResult(config, model.to(device), topology, int(blob["step"]), float(blob["wall_s"]), blob["history"])
+    return TrainResult(config, model.to(device), topology, step=int(blob["step"]), wall_s=float(blob["wall_s"]),
+                       cpu_s=float(blob.get("cpu_s", blob["wall_s"])), history=list(blob["history"]))
 
 
 class _StepLoss:

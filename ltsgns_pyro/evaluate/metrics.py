@@ -6,11 +6,14 @@ condition (:func:`~ltsgns_pyro.tasks.apply_prescribed`), so they contribute an e
 Rollout MSE averages the predicted steps 1..T: the anchor step t = 0 is **excluded** (it is the given initial
 state; the reference code included it for ProDMP models only). Last-step MSE is the MSE at t = T.
 Calibration: the fraction of ground-truth coordinates inside the central ``level`` interval of the predictive
-draws (per node coordinate, steps 1..T), over the **free** nodes only: the draws of prescribed nodes are the
+draws (per node coordinate, steps 1..T; the interval between two order statistics, :func:`interval_ranks`, with
+its exact nominal coverage), over the **free** nodes only: the draws of prescribed nodes are the
 recorded path with zero spread, trivially "covered", so ``free`` excludes them.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -39,19 +42,39 @@ def last_step_mse(pred: torch.Tensor, truth: torch.Tensor, steps: torch.Tensor) 
     return mse_over_time(pred, truth)[:, int(torch.argmax(steps))]
 
 
+def interval_ranks(num_draws: int, level: float = 0.9) -> tuple[int, int, float]:
+    """The order statistics that bound the central ``level`` interval of ``num_draws`` predictive draws.
+
+    Returns ``(j, k, nominal)``: the interval is ``[x_(j), x_(k)]`` (1-based order statistics) with
+    ``j = round((1 − level)/2 · (S + 1))`` and ``k = S + 1 − j``. For exchangeable draws a new value from the same
+    distribution falls inside with probability exactly ``(k − j)/(S + 1)``, the ``nominal`` coverage a perfectly
+    calibrated predictor reaches; it equals ``level`` when ``(1 − level)/2 · (S + 1)`` is an integer
+    (``S = 199`` for 90 %). Interpolated empirical quantiles of few draws cover less than ``level`` (32 draws and
+    5/95 % quantiles: 0.85), which is why the interval is defined by ranks.
+    """
+    if not 0 < level < 1:
+        raise ValueError(f"interval_ranks: level must lie in (0, 1), got {level}")
+    j = round((1 - level) / 2 * (num_draws + 1))
+    if j < 1:
+        raise ValueError(f"interval_ranks: {num_draws} draws are too few for a central {level:.0%} interval "
+                         f"(need >= {math.ceil(2 / (1 - level) - 1)})")
+    k = num_draws + 1 - j
+    return j, k, (k - j) / (num_draws + 1)
+
+
 def interval_coverage(
     draws: torch.Tensor, truth: torch.Tensor, steps: torch.Tensor, level: float = 0.9,
     free: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Fraction ``[B]`` of true coordinates inside the central ``level`` interval of ``draws [S, B, Q, N, D]``,
-    counted over the nodes ``free [B, N]`` (bool; default all; evaluation passes ``~batch.prescribed``)."""
-    if not 0 < level < 1:
-        raise ValueError(f"interval_coverage: level must lie in (0, 1), got {level}")
+    """Fraction ``[B]`` of true coordinates inside the central ``level`` interval of ``draws [S, B, Q, N, D]``
+    (bounded by the order statistics of :func:`interval_ranks`, whose ``nominal`` is what a calibrated predictor
+    scores), counted over the nodes ``free [B, N]`` (bool; default all; evaluation passes ``~batch.prescribed``)."""
     keep = _future(steps)
-    d = draws[:, :, keep].double()
-    t = truth[:, keep].double()
-    q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64)
-    lo, hi = torch.quantile(d, q, dim=0)
+    j, k, _ = interval_ranks(draws.shape[0], level)
+    d = draws[:, :, keep]
+    t = truth[:, keep].to(d.dtype)
+    lo = torch.kthvalue(d, j, dim=0).values
+    hi = torch.kthvalue(d, k, dim=0).values
     inside = ((t >= lo) & (t <= hi)).double()
     if free is None:
         return inside.mean(dim=(-1, -2, -3))

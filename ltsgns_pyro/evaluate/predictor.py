@@ -5,8 +5,8 @@ protocol, so baselines (MGN, MGN(M), MGN(MP)) plug in by implementing ``__call__
 
 * :class:`LTSGNSPredictor` — test-time inference (SPEC §6–7): fresh guide rows from the prior, ``iters``
   SEMTRUX iterations with σ on the C context frames through the model's fast target, then the trajectory
-  from one z ~ q (the reference protocol), the posterior-predictive mean over S samples, and predictive
-  draws ``ŷ(z) + σ·ε`` for the spread and the calibration.
+  from one z ~ q (the reference protocol), the posterior-predictive mean over S samples, and latent predictive
+  draws ``ŷ(z)`` with the noise σ of the full predictive ``ŷ(z) + σ·ε`` for the spread and the calibration.
 * :class:`NothingMovesPredictor` — the trivial reference: the anchor state held for every step, except the
   prescribed nodes, which follow their recorded path like every method's (on the plate they are the fixed
   bottom row, so this is the plain anchor state; on the tissue the gripped patch moves).
@@ -40,9 +40,12 @@ class Prediction:
     Attributes:
         single: from one posterior sample (reference protocol).
         mean: posterior-predictive mean over S samples.
-        draws: predictive draws for the spread and the calibration, or None for a deterministic method.
+        draws: latent predictive draws ŷ(z), z ~ q, for the spread and the calibration (no observation noise),
+            or None for a deterministic method.
         inference_s: wall time of inference for the batch (0 for methods without inference).
         prediction_s: wall time of predicting the single-sample trajectories of the batch.
+        noise_sigma: σ of the observation noise of the full predictive ŷ(z) + σ·ε (the evaluation adds it to the
+            draws for the predictive interval; 0 for a method without a noise model).
     """
 
     single: torch.Tensor
@@ -50,6 +53,7 @@ class Prediction:
     draws: torch.Tensor | None
     inference_s: float
     prediction_s: float
+    noise_sigma: float = 0.0
 
 
 class Predictor(Protocol):
@@ -120,7 +124,8 @@ class LTSGNSPredictor:
         config: SEMTRUX settings at test time.
         iters: SEMTRUX iterations from the prior.
         sigma: likelihood σ at test time (paper 0.01).
-        calibration_samples: predictive draws for the spread and the 90 % interval.
+        calibration_samples: predictive draws for the spread and the 90 % interval (199 gives the interval a
+            nominal coverage of exactly 0.9, :func:`~ltsgns_pyro.evaluate.metrics.interval_ranks`).
         seed: seed of the guide's streams and of the posterior samples.
         prediction_dtype: ``"float32"`` or ``"bfloat16"``: the prediction after inference (encoder, decoder,
             ProDMP) under ``torch.autocast`` with bfloat16 matrix products (~1.8× faster on a CPU with
@@ -186,8 +191,5 @@ class LTSGNSPredictor:
             single = apply_prescribed(predict(self._z(1, batch, 0)[0], enc), batch)
             prediction_s = time.perf_counter() - t0
             mean = apply_prescribed(predict(self._z(num_samples, batch, 1), enc).mean(0), batch)
-            draws = predict(self._z(self.calibration_samples, batch, 2), enc)
-            g = torch.Generator().manual_seed(stream_seed(self.seed, Stream.PREDICT, 3, batch.context_size))
-            draws = draws + self.sigma * torch.randn(draws.shape, generator=g, dtype=draws.dtype).to(draws.device)
-            draws = apply_prescribed(draws, batch)  # noise-free on the recorded path: zero spread there
-        return Prediction(single, mean, draws, inference_s, prediction_s)
+            draws = apply_prescribed(predict(self._z(self.calibration_samples, batch, 2), enc), batch)
+        return Prediction(single, mean, draws, inference_s, prediction_s, noise_sigma=self.sigma)

@@ -71,7 +71,7 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-RUN_LENGTH = ("train.epochs", "train.max_wall_s")
+RUN_LENGTH = ("train.epochs", "train.max_wall_s", "train.max_steps")
 
 
 def check_compatible(
@@ -79,9 +79,10 @@ def check_compatible(
 ) -> None:
     """Raise ``ValueError`` naming the first differing config field, data split or seed.
 
-    The run's length (:data:`RUN_LENGTH`: ``train.epochs``, ``train.max_wall_s``) may change, so a finished run
-    can be extended; no draw depends on it (they are keyed by seed, epoch, task and step). A field the
-    checkpoint lacks (added to the config later) compares as its default, the behaviour the run had."""
+    The run's length (:data:`RUN_LENGTH`: ``train.epochs``, ``train.max_wall_s``, ``train.max_steps``) may
+    change, so a finished run can be extended; no draw depends on it (they are keyed by seed, epoch, task and
+    step). A field the checkpoint lacks (added to the config later) compares as its default, the behaviour
+    the run had."""
     defaults = _flatten(RunConfig().to_dict())
     a, b = _flatten(ck["config"]), _flatten(config)
     for k in sorted(set(a) | set(b)):

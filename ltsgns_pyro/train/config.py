@@ -109,6 +109,9 @@ class TrainConfig:
         budget_clock: what ``max_wall_s`` counts: ``"wall"`` (elapsed time) or ``"cpu"`` (the process's CPU time:
             for single-threaded runs on a shared machine, the time the run would take on a core of its own,
             so that runs that shared the machine with other work still get equal budgets).
+        max_steps: stop after this many θ steps in all (over resumes; 0 = none). A step budget makes a run
+            reproducible whatever else the machine does; like ``epochs`` it may grow on resume. A run stopped by it
+            validates once at the stop only when ``validate_every > 0``.
     """
 
     epochs: int = 1000
@@ -130,6 +133,7 @@ class TrainConfig:
     checkpoint_every_steps: int = 0
     max_wall_s: float = 0.0
     budget_clock: str = "wall"
+    max_steps: int = 0
 
     def __post_init__(self) -> None:
         _check(
@@ -154,6 +158,7 @@ class TrainConfig:
                 "checkpoint_every_steps >= 0": self.checkpoint_every_steps >= 0,
                 "max_wall_s >= 0 and finite": 0 <= self.max_wall_s < math.inf,
                 "budget_clock in {'wall', 'cpu'}": self.budget_clock in ("wall", "cpu"),
+                "max_steps >= 0": self.max_steps >= 0,
             },
         )
 
@@ -169,7 +174,8 @@ class EvalConfig:
         sigma: σ of the likelihood at test time (paper 0.01).
         contexts: context sizes C evaluated.
         samples: S samples for the posterior-predictive mean.
-        calibration_samples: samples for the predictive spread and the 90 % interval.
+        calibration_samples: draws for the predictive spread and the 90 % interval (199: nominal coverage
+            exactly 0.9; fewer than 19 leave the coverage undefined, NaN).
         batch_size: test tasks per inference batch.
     """
 
@@ -179,7 +185,7 @@ class EvalConfig:
     sigma: float = 0.01
     contexts: tuple[int, ...] = (1, 5, 10, 20, 30)
     samples: int = 1
-    calibration_samples: int = 32
+    calibration_samples: int = 199
     batch_size: int = 16
 
     def __post_init__(self) -> None:

@@ -269,9 +269,15 @@ def _train(
             checkpoint(best_path, epoch, step_in_epoch)
 
     def budget_spent() -> bool:
+        if t.max_steps and step >= t.max_steps:
+            return True
         return bool(t.max_wall_s) and (cpu_s if t.budget_clock == "cpu" else train_s) >= t.max_wall_s
 
+    def validate_at_stop() -> bool:  # a time budget always validates its final θ; a step budget if asked to
+        return val_step != step and (bool(t.max_wall_s) and not t.max_steps or t.validate_every > 0)
+
     diverged = None
+    resumed_at = step
     try:
         while epoch < t.epochs and not budget_spent():
             for i, spec in enumerate(epoch_specs(tasks, cfg, epoch, seed)):
@@ -312,8 +318,9 @@ def _train(
                 checkpoint(last_path, epoch, 0)
                 continue
             break  # the budget ran out inside the epoch
-        if budget_spent() and val_step != step:  # the budget ended the run: validate its final θ once
-            run_validation()
+        if budget_spent() and (validate_at_stop() or step != resumed_at):  # the budget ended the run here
+            if validate_at_stop():
+                run_validation()
             checkpoint(last_path, epoch, step_in_epoch)
     finally:
         bar.close()
