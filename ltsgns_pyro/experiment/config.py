@@ -91,6 +91,82 @@ class BaselineSpec:
 
 
 @dataclass(frozen=True)
+class ProtocolSpec:
+    """The claims protocol (:mod:`ltsgns_pyro.experiment.protocol`, docs/experiments.md): step budgets, one network,
+    the same tuning, checkpoint and evaluation rules for every method.
+
+    Attributes:
+        steps_ltsgns, steps_mgn, steps_mgn_m, steps_mgn_mp: θ-step budget per method (equal CPU time on one core).
+        step_cost_ms: the measured CPU milliseconds per step the budgets were derived from (ltsgns, mgn, mgn-m,
+            mgn-mp), recorded beside them.
+        cpu_minutes: the CPU budget the step counts stand for.
+        validations: validations per budget (every ``steps // validations`` steps).
+        val_trajectories: validation trajectories (the first n of the split).
+        lrs: learning-rate candidates; mgn_noise: MGN / MGN(M) training-noise σ candidates.
+        tune_fraction, tune_seed: tuning runs train ``tune_fraction`` of the budget with this seed.
+        latent, num_blocks, repeats, decoder_hidden: the network of every method.
+        decoder_init_scale: initial decoder output scale of LTS-GNS and MGN(MP).
+        num_anchors: training anchors per trajectory of LTS-GNS and MGN(MP).
+        checkpoint_every: θ steps between training checkpoints.
+        eval_iters: test-time SEMTRUX iterations; calibration_samples: predictive draws for the intervals;
+            pp_samples: draws of the posterior-predictive mean.
+        pointcloud_trajectories: test trajectories evaluated with point-cloud context (0 = all).
+        scaling, scaling_methods: extra budget multiples evaluated for ``tune_seed`` of these methods.
+    """
+
+    steps_ltsgns: int = 1
+    steps_mgn: int = 1
+    steps_mgn_m: int = 1
+    steps_mgn_mp: int = 1
+    step_cost_ms: tuple[float, ...] = ()
+    cpu_minutes: float = 30.0
+    validations: int = 10
+    val_trajectories: int = 20
+    lrs: tuple[float, ...] = (5e-4, 1e-3, 2e-3)
+    mgn_noise: tuple[float, ...] = (1e-2, 3e-3, 1e-3)
+    tune_fraction: float = 1 / 3
+    tune_seed: int = 0
+    latent: int = 64
+    num_blocks: int = 3
+    repeats: int = 1
+    decoder_hidden: int = 128
+    decoder_init_scale: float = 0.01
+    num_anchors: int = 5
+    checkpoint_every: int = 100
+    eval_iters: int = 100
+    calibration_samples: int = 199
+    pp_samples: int = 16
+    pointcloud_trajectories: int = 60
+    scaling: tuple[float, ...] = (0.5, 2.0)
+    scaling_methods: tuple[str, ...] = ("ltsgns", "mgn", "mgn-m")
+
+    def __post_init__(self) -> None:
+        checks = {
+            "steps_* >= 1": min(self.steps_ltsgns, self.steps_mgn, self.steps_mgn_m, self.steps_mgn_mp) >= 1,
+            "validations >= 1": self.validations >= 1,
+            "val_trajectories >= 1": self.val_trajectories >= 1,
+            "lrs non-empty, each > 0": bool(self.lrs) and min(self.lrs) > 0,
+            "mgn_noise non-empty, each >= 0": bool(self.mgn_noise) and min(self.mgn_noise) >= 0,
+            "0 < tune_fraction <= 1": 0 < self.tune_fraction <= 1,
+            "latent, num_blocks, repeats, decoder_hidden >= 1":
+                min(self.latent, self.num_blocks, self.repeats, self.decoder_hidden) >= 1,
+            "decoder_init_scale > 0": self.decoder_init_scale > 0,
+            "num_anchors >= 1": self.num_anchors >= 1,
+            "checkpoint_every >= 1": self.checkpoint_every >= 1,
+            "eval_iters >= 0": self.eval_iters >= 0,
+            "calibration_samples >= 19": self.calibration_samples >= 19,
+            "pp_samples >= 16": self.pp_samples >= 16,
+            "pointcloud_trajectories >= 0": self.pointcloud_trajectories >= 0,
+            "scaling: each > 0": all(x > 0 for x in self.scaling),
+            f"scaling_methods from {ALL_METHODS}": set(self.scaling_methods) <= set(ALL_METHODS),
+            "step_cost_ms: empty or 4 values": len(self.step_cost_ms) in (0, 4),
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"ProtocolSpec: invalid value, need {'; '.join(bad)}")
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A grid of (method, seed, context type) runs (SPEC §7: mean ± std over seeds, C ∈ contexts).
 
@@ -102,6 +178,8 @@ class ExperimentConfig:
         contexts: context sizes C evaluated.
         split: evaluation split.
         data, ltsgns, baselines: the sections above; ``ltsgns`` is a full :class:`RunConfig`.
+        protocol: the claims protocol (:class:`ProtocolSpec`, a ``[protocol]`` table); with it the grid runs
+            :mod:`ltsgns_pyro.experiment.protocol` (step budgets, tuning, best-validation checkpoints).
         train_wall_s: one training budget for every method, in seconds of optimiser-step time (LTS-GNS
             ``train.max_wall_s``, the baselines' ``max_wall_s``), so that the comparison is at equal cost;
             0 = each method's own config. It replaces LTS-GNS's ``train.max_wall_s``; not with
@@ -121,6 +199,7 @@ class ExperimentConfig:
     baselines: BaselineSpec = field(default_factory=BaselineSpec)
     train_wall_s: float = 0.0
     budget_clock: str = "wall"
+    protocol: ProtocolSpec | None = None
 
     def __post_init__(self) -> None:
         checks = {
@@ -136,6 +215,8 @@ class ExperimentConfig:
             "budget_clock in {'wall', 'cpu'}": self.budget_clock in ("wall", "cpu"),
             "train_wall_s >= 0 and finite": 0 <= self.train_wall_s < float("inf"),
             "train_wall_s or baselines.max_wall_s, not both": not (self.train_wall_s and self.baselines.max_wall_s),
+            "no train_wall_s with a [protocol] (its budgets are step counts)":
+                not (self.protocol and self.train_wall_s),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -155,6 +236,10 @@ def _strict(cls: type, values: dict[str, Any], where: str) -> dict[str, Any]:
             if not isinstance(v, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
                 raise _bad(w, "a list of integers", v)
             v = tuple(v)
+        elif t.startswith("tuple[float"):
+            if not isinstance(v, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                raise _bad(w, "a list of numbers", v)
+            v = tuple(float(x) for x in v)
         elif t.startswith("tuple[str"):
             if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
                 raise _bad(w, "a list of strings", v)
@@ -174,7 +259,7 @@ def _strict(cls: type, values: dict[str, Any], where: str) -> dict[str, Any]:
 def experiment_from_dict(doc: dict[str, Any], source: str = "<dict>") -> ExperimentConfig:
     """Build an :class:`ExperimentConfig` from a parsed TOML document; errors name key and ``source``."""
     doc = dict(doc)
-    tables = {"data": DataSpec, "baselines": BaselineSpec}
+    tables = {"data": DataSpec, "baselines": BaselineSpec, "protocol": ProtocolSpec}
     kwargs: dict[str, Any] = {}
     for name, cls in tables.items():
         if name in doc:

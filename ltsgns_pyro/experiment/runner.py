@@ -161,6 +161,20 @@ def run_experiment(
         raise ValueError(f"workers: expected an integer >= 1, got {workers}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if cfg.protocol is not None:  # the claims protocol: cells claimed one by one, so processes may share OUT
+        from ltsgns_pyro.experiment.protocol import run_protocol
+
+        if workers > 1 or run_cell is not None:
+            raise ValueError("a [protocol] grid runs one cell per process: start the command once per core instead "
+                             "of --workers")
+        check_frozen_config(cfg, out)
+        data = ensure_data(cfg, out, progress)
+        run_protocol(cfg, out, data, log=log)
+        if summarize:
+            from ltsgns_pyro.experiment.claims import write_claims_summary
+
+            write_claims_summary(cfg, out, data)
+        return out / "results.csv"
     with _exclusive(out):
         return _run(cfg, out, progress, log, summarize, workers, threads, run_cell)
 
