@@ -321,3 +321,20 @@ def test_reduced_main_job(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "| nothing_moves | 3 |" in report and "| ltsgns | 1 |" in report
     assert "mse_vs_context.png" in report and (tmp_path / "eval" / "mse_vs_context.png").exists()
+
+
+def test_a_step_budget_stops_mid_epoch_and_grows_on_resume_to_the_same_run(data_dir, tmp_path):
+    cfg = replace(MICRO, train=replace(MICRO.train, epochs=100, validate_every=0, checkpoint_every_steps=0))
+    ref = train(replace(cfg, train=replace(cfg.train, max_steps=7)), data_dir, tmp_path / "ref", progress=False,
+                log=lambda s: None)
+    assert ref.steps == 7 and ref.budget_stop and ref.epochs == 2  # 3 steps per epoch: stopped inside epoch 2
+    assert not (tmp_path / "ref" / "best.pt").exists()  # validate_every = 0: no validation at the stop
+    train(replace(cfg, train=replace(cfg.train, max_steps=4)), data_dir, tmp_path / "run", progress=False,
+          log=lambda s: None)
+    again = train(replace(cfg, train=replace(cfg.train, max_steps=4)), data_dir, tmp_path / "run", resume=True,
+                  progress=False, log=lambda s: None)
+    assert again.steps == 4  # a finished step budget resumed does nothing more
+    res = train(replace(cfg, train=replace(cfg.train, max_steps=7)), data_dir, tmp_path / "run", resume=True,
+                progress=False, log=lambda s: None)
+    assert res.steps == 7
+    _same(load_checkpoint(tmp_path / "ref" / "last.pt"), load_checkpoint(tmp_path / "run" / "last.pt"))

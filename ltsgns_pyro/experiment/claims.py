@@ -1,4 +1,4 @@
-"""Summary of a claims-protocol grid (docs/experiments.md): ratios with bootstrap intervals, verdicts, figures.
+"""Summary of a claims-protocol grid (docs/claims_protocol.md): ratios with bootstrap intervals, verdicts, figures.
 
 Inputs are the finished cells (``OUT/cells/*.json``, :mod:`.protocol`): per test trajectory, the rollout MSE of
 every method and of "nothing moves" at every C. Outputs: ``OUT/results.csv`` (one row per cell, method, context

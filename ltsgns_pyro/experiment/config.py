@@ -112,6 +112,8 @@ class ProtocolSpec:
             pp_samples: draws of the posterior-predictive mean.
         pointcloud_trajectories: test trajectories evaluated with point-cloud context (0 = all).
         scaling, scaling_methods: extra budget multiples evaluated for ``tune_seed`` of these methods.
+        sanity_gate: refuse a method's grid runs unless its tuned run beats "nothing moves" on validation (off
+            only for smoke runs too short to learn anything).
     """
 
     steps_ltsgns: int = 1
@@ -139,6 +141,7 @@ class ProtocolSpec:
     pointcloud_trajectories: int = 60
     scaling: tuple[float, ...] = (0.5, 2.0)
     scaling_methods: tuple[str, ...] = ("ltsgns", "mgn", "mgn-m")
+    sanity_gate: bool = True
 
     def __post_init__(self) -> None:
         checks = {
@@ -244,6 +247,8 @@ def _strict(cls: type, values: dict[str, Any], where: str) -> dict[str, Any]:
             if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
                 raise _bad(w, "a list of strings", v)
             v = tuple(v)
+        elif t == "bool" and not isinstance(v, bool):
+            raise _bad(w, "true or false", v)
         elif t == "int" and (isinstance(v, bool) or not isinstance(v, int)):
             raise _bad(w, "an integer", v)
         elif t == "float":

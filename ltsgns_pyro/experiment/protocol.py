@@ -1,4 +1,4 @@
-"""The claims protocol (docs/experiments.md): one rule for every method where the paper is silent.
+"""The claims protocol (docs/claims_protocol.md): one rule for every method where the paper is silent.
 
 A grid with a ``[protocol]`` table runs this instead of the per-method budgets of :mod:`.methods`:
 
@@ -146,7 +146,7 @@ class SanityGateFailed(RuntimeError):
 def sanity_gate(cfg: ExperimentConfig, method: str, out: Path) -> None:
     """Refuse the grid runs of ``method`` unless its chosen tuning run beats "nothing moves" on validation."""
     hyper = chosen(cfg, method, out)
-    if hyper is None:
+    if hyper is None or not cfg.protocol.sanity_gate:
         return
     p = cfg.protocol
     key = Cell("tune", method, p.tune_seed, hyper["lr"], hyper.get("noise")).key
