@@ -103,8 +103,12 @@ def test_main_cells_are_evaluated_at_their_best_validation(cfg, grid):
     for mark, res in doc["test"].items():
         budget = round(p.steps_ltsgns * float(mark))
         assert res["selected_step"] == best_up_to(doc["validations"], budget)["step"] <= budget
-        mesh = res["per_trajectory"] if "per_trajectory" in res else res["mesh"]["per_trajectory"]
+        mesh = res["mesh"]["per_trajectory"]
         assert len(mesh["ltsgns@C=1"]["rollout_mse"]) == 3  # the whole test split
+        if mark != "1":  # the extra budget marks: mesh context at the scaling contexts only
+            assert "pointcloud" not in res and set(mesh) == {"ltsgns@C=1", "nothing_moves@C=1"}
+            continue
+        assert set(mesh) == {f"{m}@C={c}" for m in ("ltsgns", "nothing_moves") for c in cfg.contexts}
         assert len(res["pointcloud"]["per_trajectory"]["ltsgns@C=1"]["rollout_mse"]) == p.pointcloud_trajectories
         row = next(r for r in res["mesh"]["rows"] if r["method"] == "ltsgns")
         assert row["coverage_nominal"] == pytest.approx(0.9) and 0 <= row["coverage90_latent"] <= row["coverage90"]

@@ -92,7 +92,7 @@ class BaselineSpec:
 
 @dataclass(frozen=True)
 class ProtocolSpec:
-    """The claims protocol (:mod:`ltsgns_pyro.experiment.protocol`, docs/experiments.md): step budgets, one network,
+    """The claims protocol (:mod:`ltsgns_pyro.experiment.protocol`, docs/claims_protocol.md): step budgets, one network,
     the same tuning, checkpoint and evaluation rules for every method.
 
     Attributes:
@@ -111,7 +111,8 @@ class ProtocolSpec:
         eval_iters: test-time SEMTRUX iterations; calibration_samples: predictive draws for the intervals;
             pp_samples: draws of the posterior-predictive mean.
         pointcloud_trajectories: test trajectories evaluated with point-cloud context (0 = all).
-        scaling, scaling_methods: extra budget multiples evaluated for ``tune_seed`` of these methods.
+        scaling, scaling_methods: extra budget multiples evaluated for ``tune_seed`` of these methods;
+            scaling_contexts: the C of those extra evaluations (mesh context only; the whole grid at 1×).
         sanity_gate: refuse a method's grid runs unless its tuned run beats "nothing moves" on validation (off
             only for smoke runs too short to learn anything).
     """
@@ -141,6 +142,7 @@ class ProtocolSpec:
     pointcloud_trajectories: int = 60
     scaling: tuple[float, ...] = (0.5, 2.0)
     scaling_methods: tuple[str, ...] = ("ltsgns", "mgn", "mgn-m")
+    scaling_contexts: tuple[int, ...] = (1, 10)
     sanity_gate: bool = True
 
     def __post_init__(self) -> None:
@@ -162,6 +164,7 @@ class ProtocolSpec:
             "pointcloud_trajectories >= 0": self.pointcloud_trajectories >= 0,
             "scaling: each > 0": all(x > 0 for x in self.scaling),
             f"scaling_methods from {ALL_METHODS}": set(self.scaling_methods) <= set(ALL_METHODS),
+            "scaling_contexts non-empty, each >= 1": bool(self.scaling_contexts) and min(self.scaling_contexts) >= 1,
             "step_cost_ms: empty or 4 values": len(self.step_cost_ms) in (0, 4),
         }
         bad = [k for k, ok in checks.items() if not ok]

@@ -18,8 +18,9 @@ A grid with a ``[protocol]`` table runs this instead of the per-method budgets o
   *mesh-trained* model on the first ``pointcloud_trajectories`` test trajectories; per-trajectory values kept for
   paired statistics; ``calibration_samples`` draws for the intervals, ``pp_samples`` for the predictive mean.
 * **More training**: seed ``tune_seed`` of ``scaling_methods`` trains to ``max(scaling)`` × the budget and is
-  evaluated at every ``scaling`` mark (best validation up to that mark): the 1× result of that seed is the same
-  model a 1× run would select, since a run's first steps do not depend on its length.
+  evaluated at every ``scaling`` mark (best validation up to that mark; mesh context at ``scaling_contexts``):
+  the 1× result of that seed is the same model a 1× run would select, since a run's first steps do not depend on
+  its length.
 
 Cells (:class:`Cell`) are resumable: training resumes from its checkpoint, the validation history lives in
 ``runs/KEY/protocol.json``, and a finished cell is ``cells/KEY.json`` (small; committed with the results, so a
@@ -341,22 +342,25 @@ def best_up_to(validations: list[dict[str, Any]], step: int) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------------- evaluation
 
 
-def evaluate_snapshot(trainer: Trainer, snapshot: Path, log: Callable[[str], None]) -> dict[str, Any]:
+def evaluate_snapshot(trainer: Trainer, snapshot: Path, log: Callable[[str], None],
+                      full: bool = True) -> dict[str, Any]:
     """Test metrics of one selected model, per trajectory: mesh context on the whole split (with "nothing moves"),
     and for LTS-GNS point-cloud context through the same mesh-trained model on the first
-    ``pointcloud_trajectories`` test trajectories."""
+    ``pointcloud_trajectories`` test trajectories. ``full = False`` (the extra budget marks): mesh context at
+    ``scaling_contexts`` only."""
     from ltsgns_pyro.evaluate import NothingMovesPredictor, evaluate
     from ltsgns_pyro.train.components import load_tasks
 
     cfg, p = trainer.cfg, trainer.cfg.protocol
     rc = ltsgns_config(cfg, trainer.lr)
     out: dict[str, Any] = {}
-    types = ("mesh", "pointcloud") if trainer.method == LTSGNS and "pointcloud" in cfg.context_types else ("mesh",)
-    for ctx in types:
+    pc = full and trainer.method == LTSGNS and "pointcloud" in cfg.context_types
+    for ctx in ("mesh", "pointcloud") if pc else ("mesh",):
         n = p.pointcloud_trajectories if ctx == "pointcloud" else 0
         tasks = load_tasks(trainer.data, rc, cfg.split, context=ctx, max_trajectories=n)
         preds = [trainer.predictor(snapshot, tasks, trainer.seed), NothingMovesPredictor()]
-        contexts = cfg.contexts if trainer.method == LTSGNS else (cfg.contexts[0],)
+        contexts = tuple(cfg.contexts) if full else tuple(c for c in p.scaling_contexts if c <= tasks.num_steps)
+        contexts = contexts if trainer.method == LTSGNS else contexts[:1]
         t0 = time.perf_counter()
         res = evaluate(preds, tasks, contexts, samples=p.pp_samples, batch_size=rc.eval.batch_size,
                        seed=trainer.seed)
@@ -398,7 +402,8 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, data: Path, out: Path, log: Call
             snap = trainer.run_dir / "snapshots" / f"step{pick['step']}.pt"
             log(f"  budget x{mark:g}: step {pick['step']} (validation MSE {pick['val_mse']:.4g})")
             doc["test"][f"{mark:g}"] = {"selected_step": pick["step"], "budget_steps": steps,
-                                        "train_cpu_s": _cpu_at(vals, steps), **evaluate_snapshot(trainer, snap, log)}
+                                        "train_cpu_s": _cpu_at(vals, steps),
+                                        **evaluate_snapshot(trainer, snap, log, full=mark == 1.0)}
     doc["cell_wall_s"] = time.perf_counter() - t0
     (out / CELLS).mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / CELLS / f"{cell.key}.json", json.dumps(doc, indent=1) + "\n")
