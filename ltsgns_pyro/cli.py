@@ -1,4 +1,5 @@
-"""Command line interface: ``ltsgns {run,train,evaluate,experiment,generate,show,export}``."""
+"""Command line interface: ``ltsgns {run,train,evaluate,experiment,generate,merge,show,export,import,
+export-pickles}``."""
 
 from __future__ import annotations
 
@@ -78,6 +79,34 @@ def cmd_export(args: argparse.Namespace) -> int:
     tr = TrajectoryFile(args.file, normalized=not args.world)[args.traj]
     for p in export_xdmf(args.out, tr.mesh_pos, tr.faces, tr.collider_pos, tr.collider_faces):
         print(p)
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    """Convert reference-format pickles (FORMAT_DIR/{name}_{train,val|eval,test}.pkl) into DIR/{task}_{split}.h5."""
+    from ltsgns_pyro.data.interop import import_pickles
+
+    report = import_pickles(args.format_dir, args.task, args.out, name=args.name, truncate=args.truncate,
+                            rel_tol=args.tolerance)
+    for split, p in report.paths.items():
+        ignored = report.ignored_keys[split]
+        note = f"  (ignored keys: {', '.join(ignored)})" if ignored else ""
+        print(f"{split}: {p}  {report.counts[split]} trajectories from {report.sources[split].name}{note}")
+    if report.truncated_to is not None:
+        print(f"all trajectories truncated to {report.truncated_to} steps")
+    for w in report.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return 0
+
+
+def cmd_export_pickles(args: argparse.Namespace) -> int:
+    """Write DIR/{task}_{split}.h5 as reference-format pickles FORMAT_DIR/{name}_{split}.pkl."""
+    from ltsgns_pyro.data.interop import export_pickles
+
+    paths = export_pickles(args.dir, args.out, task=args.task, name=args.name, val_name=args.val_name,
+                           point_clouds=not args.no_point_clouds, seed=args.seed)
+    for split, p in paths.items():
+        print(f"{split}: {p}")
     return 0
 
 
@@ -256,6 +285,32 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", required=True, help="XDMF path")
     e.add_argument("--world", action="store_true", help="world units instead of normalised coordinates")
     e.set_defaults(func=cmd_export)
+
+    i = sub.add_parser("import", help="convert reference-format pickles (the paper's code, GGNS) into "
+                       "DIR/{task}_{split}.h5")
+    i.add_argument("format_dir", help="folder with {name}_{train,val,test}.pkl (val may be named eval)")
+    i.add_argument("--task", required=True, choices=sorted(FAMILIES), help="task family of the pickles")
+    i.add_argument("--out", required=True, help="output folder")
+    i.add_argument("--name", default=None, help="data-set name, the file prefix (default: deformable_plate / "
+                   "tissue_manipulation, or the one prefix with a _train.pkl)")
+    i.add_argument("--truncate", action="store_true", help="cut trajectories of different lengths to the shortest "
+                   "(default: refuse them)")
+    i.add_argument("--tolerance", type=float, default=1e-6, help="relative tolerance of 'never moves' and 'follows "
+                   "the gripper' when the prescribed nodes are derived (times the mesh size; default 1e-6)")
+    i.set_defaults(func=cmd_import)
+
+    w = sub.add_parser("export-pickles", help="write DIR/{task}_{split}.h5 as reference-format pickles")
+    w.add_argument("dir", help="data folder with {task}_{train,val,test}.h5")
+    w.add_argument("--out", required=True, help="output folder (FORMAT_DIR)")
+    w.add_argument("--task", default=None, choices=sorted(FAMILIES), help="task (default: the one in DIR)")
+    w.add_argument("--name", default=None, help="data-set name, the file prefix (default: deformable_plate / "
+                   "tissue_manipulation)")
+    w.add_argument("--val-name", default="val", choices=["val", "eval"], help="suffix of the validation file "
+                   "(GGNS: eval)")
+    w.add_argument("--no-point-clouds", action="store_true", help="write no point clouds (default: the stored ones, "
+                   "else drawn by the project's sampler)")
+    w.add_argument("--seed", type=int, default=0, help="seed of drawn point clouds")
+    w.set_defaults(func=cmd_export_pickles)
     return p
 
 

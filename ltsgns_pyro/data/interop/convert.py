@@ -284,9 +284,13 @@ def _read_trajectory(raw: Any, task: str, where: _Where) -> _Record:
         raise InteropError(f"{where.path.name}: trajectory {where.index}: expected a dict, got {type(raw).__name__}")
     missing = [k for k in lay.required if k not in raw]
     if missing:
+        other = [t for t, lo in LAYOUTS.items() if t != task and lo.mesh in raw]
+        hint = f"; its keys are those of a {other[0]!r} trajectory: wrong --task?" if other else ""
         raise InteropError(f"{where.path.name}: trajectory {where.index}: missing keys {missing} (a {task} "
-                           f"trajectory of the reference format has {list(lay.required)})")
+                           f"trajectory of the reference format has {list(lay.required)}){hint}")
     mesh = _frames(raw[lay.mesh], where, lay.mesh, fam.dim)
+    if len(mesh) < 2:
+        raise where.error(lay.mesh, f"a trajectory needs at least two steps, got {len(mesh)}")
     kin = _frames(raw[lay.kinematic], where, lay.kinematic, fam.dim, single_point=True)
     if len(kin) != len(mesh):
         raise where.error(lay.kinematic, f"{len(kin)} steps, but {lay.mesh!r} has {len(mesh)}")
@@ -326,22 +330,34 @@ def prescribed_mask(tr: Trajectory, rel_tol: float = 1e-6) -> tuple[np.ndarray, 
     is ``rel_tol`` times the size of the frame-0 mesh (its extent or largest coordinate).
     """
     tol = _tolerance(tr.mesh_pos, rel_tol)
+    disp = tr.mesh_pos - tr.mesh_pos[:1]  # [T+1, N, D]
+    moved = np.linalg.norm(disp, axis=2).max(0)  # [N] largest displacement of each node
     if tr.task == "plate":
         y = tr.mesh_pos[0, :, 1]
-        return y <= y.min() + tol, None
-    disp = tr.mesh_pos - tr.mesh_pos[:1]  # [T+1, N, D]
-    fixed = np.linalg.norm(disp, axis=2).max(0) <= tol
+        bottom = y <= y.min() + tol
+        worst = float(moved[bottom].max())
+        return bottom, None if worst <= tol else f"a bottom-row node moves by {worst:.3g} (not fixed?)"
+    fixed = moved <= tol
     grip = tr.collider_pos - tr.collider_pos[:1]  # [T+1, M, D]
     if np.linalg.norm(grip, axis=2).max() <= tol:
         return fixed, "the gripper never moves: only the nodes that never move are prescribed"
-    follows = np.zeros_like(fixed)
-    for j in range(grip.shape[1]):
-        follows |= np.linalg.norm(disp - grip[:, j : j + 1], axis=2).max(0) <= tol
-    warning = None if follows.any() else "no node follows the gripper: only the nodes that never move are prescribed"
-    return fixed | follows, warning
+    error = np.min([np.linalg.norm(disp - grip[:, j : j + 1], axis=2).max(0) for j in range(grip.shape[1])], axis=0)
+    follows = error <= tol
+    if follows.any():
+        return fixed | follows, None
+    best = int(np.argmin(error))
+    return fixed, (f"no node follows the gripper within {tol:.3g} (closest: node {best}, off by up to "
+                   f"{error[best]:.3g}; a larger tolerance would take it): only the nodes that never move are "
+                   "prescribed")
 
 
 # --- import -------------------------------------------------------------------------------------------------
+
+def _check_name(name: str) -> str:
+    if not name or os.sep in name or "/" in name or name.startswith("."):
+        raise ValueError(f"name: a data-set name is a plain file prefix, got {name!r}")
+    return name
+
 
 def split_files(format_dir: str | os.PathLike, task: str, name: str | None = None) -> dict[str, Path]:
     """The pickles of the three splits in ``format_dir``: ``{name}_{train,val,test}.pkl`` (``eval`` accepted
@@ -349,7 +365,9 @@ def split_files(format_dir: str | os.PathLike, task: str, name: str | None = Non
     d = Path(format_dir)
     if not d.is_dir():
         raise FileNotFoundError(f"{d}: no such folder")
-    if name is None:
+    if name is not None:
+        _check_name(name)
+    else:
         default = layout(task).name
         prefixes = sorted(p.name[: -len("_train.pkl")] for p in d.glob("*_train.pkl"))
         if default in prefixes or not prefixes:
@@ -382,15 +400,20 @@ def _read_split(path: Path, task: str) -> tuple[list[_Record], list[str], str]:
     return records, keys, sha
 
 
-def _file_attrs(records: list[_Record]) -> dict[str, Any]:
+def _file_attrs(records: list[_Record], others: list[_Record]) -> dict[str, Any]:
     """``base_seed``, ``nu_mode``, ``generator_version``, ``rejected_seeds`` restored from this project's
-    export when every trajectory carries the same file entry, else the values of imported data."""
-    files = [r.meta["file"] for r in records if r.meta]
-    if records and len(files) == len(records) and all(f == files[0] for f in files):
+    export when every trajectory of the split carries the same file entry (an empty split: when the entries of
+    ``others``, all trajectories, agree on all but the rejected draws, of which it has none), else the values
+    of imported data."""
+    pool = records or others
+    files = [r.meta["file"] for r in pool if r.meta]
+    if pool and len(files) == len(pool):
         f = files[0]
-        return {"base_seed": int(f.get("base_seed", -1)), "nu_mode": str(f.get("nu_mode", "imported")),
-                "generator_version": str(f.get("generator_version", IMPORTED_VERSION)),
-                "rejected_seeds": [int(s) for s in f.get("rejected_seeds", [])]}
+        shared = ("base_seed", "nu_mode", "generator_version")
+        if all(g == f if records else all(g.get(k) == f.get(k) for k in shared) for g in files):
+            return {"base_seed": int(f.get("base_seed", -1)), "nu_mode": str(f.get("nu_mode", "imported")),
+                    "generator_version": str(f.get("generator_version", IMPORTED_VERSION)),
+                    "rejected_seeds": [int(x) for x in f.get("rejected_seeds", [])] if records else []}
     return {"base_seed": -1, "nu_mode": "imported", "generator_version": IMPORTED_VERSION, "rejected_seeds": []}
 
 
@@ -467,7 +490,7 @@ def import_pickles(
     partial: dict[str, Path] = {}
     try:
         for split in SPLITS:
-            fattrs = _file_attrs(records[split])
+            fattrs = _file_attrs(records[split], [r for rs in records.values() for r in rs])
             provenance = {
                 "generator_version": fattrs["generator_version"],
                 "source_format": SOURCE_FORMAT,
@@ -550,8 +573,8 @@ def _trajectory_dict(tr: Trajectory, clouds: PointClouds | None, file_meta: dict
         d[lay.collider_edges] = _both_directions(edges_from_cells(tr.collider_faces))
     if clouds is not None:
         d[lay.points] = clouds.frames()
-        if lay.colors is not None and clouds.colors is not None:
-            d[lay.colors] = clouds.color_frames()
+        if lay.colors is not None:  # the reference loader reads colours with the points: zeros if none stored
+            d[lay.colors] = clouds.color_frames() or [np.zeros((len(p), 3)) for p in clouds.frames()]
     d[NU_KEY] = float(tr.poisson_ratio)
     d[META_KEY] = {"seed": int(tr.seed), "youngs_modulus": float(tr.youngs_modulus), "params": dict(tr.params),
                    "file": file_meta}
@@ -587,7 +610,7 @@ def export_pickles(
     lay = layout(task)
     if val_name not in SPLIT_SUFFIXES["val"]:
         raise ValueError(f"val_name: expected one of {SPLIT_SUFFIXES['val']}, got {val_name!r}")
-    name = name or lay.name
+    name = _check_name(name or lay.name)
     payload: dict[str, list[dict[str, Any]]] = {}
     for split in SPLITS:
         f = TrajectoryFile(d / f"{task}_{split}.h5", normalized=False)
