@@ -193,6 +193,17 @@ def _write_reference(folder: Path, task: str, steps: int = 8, val_name: str = "v
     return folder
 
 
+def _edited_reference(folder: Path, task: str, edit, split: str = "train", steps: int = 3,
+                      n: tuple = (1, 1, 1)) -> Path:
+    """A hand-built reference folder whose ``split`` file has had ``edit(list of dicts)`` applied."""
+    src = _write_reference(folder, task, steps=steps, n=n)
+    p = src / f"{'deformable_plate' if task == 'plate' else 'tissue_manipulation'}_{split}.pkl"
+    data = pickle.loads(p.read_bytes())
+    edit(data)
+    p.write_bytes(pickle.dumps(data))
+    return src
+
+
 def test_hand_built_reference_layout_sizes():
     d = _tissue_trajectory(np.random.default_rng(0), 2, 0.0)
     assert d["tissue_mesh_triangles"].shape == (718, 3) and d["tissue_mesh_edges"].shape == (2154, 2)
@@ -263,11 +274,12 @@ def _no_output(folder: Path) -> None:
 
 
 def test_malicious_pickle_is_refused_without_running(tmp_path, capsys):
-    src = _write_reference(tmp_path / "ref", "plate", steps=3, n=(1, 1, 1))
     marker = tmp_path / "pwned"
-    data = pickle.loads((src / "deformable_plate_val.pkl").read_bytes())
-    data[0]["pcd_colors"] = [_RunsACommand(marker)] + data[0]["pcd_colors"][1:]  # deep inside a valid file
-    (src / "deformable_plate_val.pkl").write_bytes(pickle.dumps(data))
+
+    def plant(data):  # deep inside an otherwise valid file
+        data[0]["pcd_colors"] = [_RunsACommand(marker)] + data[0]["pcd_colors"][1:]
+
+    src = _edited_reference(tmp_path / "ref", "plate", plant, split="val")
     with pytest.raises(UnsafePickleError, match=r"deformable_plate_val.pkl: refused global (posix|os)\.system"):
         import_pickles(src, "plate", tmp_path / "out")
     assert not marker.exists()
@@ -306,12 +318,13 @@ def test_numpy1_names_and_torch_tensors_are_read(tmp_path):
 
 
 def test_torch_tensor_trajectories_import(tmp_path):
-    src = _write_reference(tmp_path / "ref", "plate", steps=3, n=(1, 1, 1))
-    p = src / "deformable_plate_train.pkl"
-    data = pickle.loads(p.read_bytes())
-    numpy_nodes = [x.copy() for x in data[0]["nodes_grid"]]
-    data[0]["nodes_grid"] = [torch.from_numpy(x) for x in numpy_nodes]
-    p.write_bytes(pickle.dumps(data))
+    numpy_nodes = []
+
+    def to_torch(data):
+        numpy_nodes.extend(x.copy() for x in data[0]["nodes_grid"])
+        data[0]["nodes_grid"] = [torch.from_numpy(x) for x in numpy_nodes]
+
+    src = _edited_reference(tmp_path / "ref", "plate", to_torch)
     out = import_pickles(src, "plate", tmp_path / "out").paths["train"]
     assert np.array_equal(TrajectoryFile(out, normalized=False)[0].mesh_pos, np.stack(numpy_nodes))
 
@@ -357,22 +370,14 @@ MALFORMED = {
 @pytest.mark.parametrize("case", sorted(MALFORMED))
 def test_malformed_files_are_refused_naming_trajectory_and_key(case, tmp_path):
     edit, message = MALFORMED[case]
-    src = _write_reference(tmp_path / "ref", "plate", steps=3, n=(2, 1, 1))
-    p = src / "deformable_plate_train.pkl"
-    data = pickle.loads(p.read_bytes())
-    edit(data[1])
-    p.write_bytes(pickle.dumps(data))
+    src = _edited_reference(tmp_path / "ref", "plate", lambda data: edit(data[1]), n=(2, 1, 1))
     with pytest.raises(InteropError, match=message):
         import_pickles(src, "plate", tmp_path / "out")
     _no_output(tmp_path / "out")
 
 
 def test_different_lengths_are_truncated_on_request(tmp_path):
-    src = _write_reference(tmp_path / "ref", "plate", steps=3, n=(2, 1, 1))
-    p = src / "deformable_plate_train.pkl"
-    data = pickle.loads(p.read_bytes())
-    MALFORMED["length"][0](data[1])
-    p.write_bytes(pickle.dumps(data))
+    src = _edited_reference(tmp_path / "ref", "plate", lambda data: MALFORMED["length"][0](data[1]), n=(2, 1, 1))
     report = import_pickles(src, "plate", tmp_path / "out", truncate=True)
     assert report.truncated_to == 3
     f = TrajectoryFile(report.paths["train"])
@@ -411,11 +416,10 @@ def test_a_failed_write_leaves_no_file(tmp_path, monkeypatch):
 
 
 def test_a_gripper_no_node_follows_is_reported(tmp_path):
-    src = _write_reference(tmp_path / "ref", "tissue", steps=3, n=(1, 1, 1))
-    p = src / "tissue_manipulation_train.pkl"
-    data = pickle.loads(p.read_bytes())
-    data[0]["gripper_position"] = [g + [0.0, 0.0, 1e-3 * t] for t, g in enumerate(data[0]["gripper_position"])]
-    p.write_bytes(pickle.dumps(data))
+    def lift(data):  # the gripper drifts off its node
+        data[0]["gripper_position"] = [g + [0.0, 0.0, 1e-3 * t] for t, g in enumerate(data[0]["gripper_position"])]
+
+    src = _edited_reference(tmp_path / "ref", "tissue", lift)
     report = import_pickles(src, "tissue", tmp_path / "out")
     assert len(report.warnings) == 1 and "no node follows the gripper" in report.warnings[0]
     assert TrajectoryFile(report.paths["train"])[0].prescribed_mask.sum() == 121

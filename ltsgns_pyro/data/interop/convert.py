@@ -22,6 +22,7 @@ import numpy as np
 
 from ltsgns_pyro.data.hdf5 import (
     GENERATOR_VERSION,
+    DatasetError,
     Normalization,
     TrajectoryFile,
     chunk_shape,
@@ -264,8 +265,13 @@ def _meta(raw: Mapping[str, Any], where: _Where) -> dict[str, Any] | None:
     ok = (isinstance(meta, dict) and isinstance(meta.get("seed"), int) and isinstance(meta.get("youngs_modulus"), float)
           and isinstance(meta.get("params"), dict) and isinstance(meta.get("file"), dict)
           and all(isinstance(k, str) and isinstance(v, (int, float, str)) for k, v in meta["params"].items()))
+    f = meta.get("file") if ok else None
+    ok = ok and isinstance(f.get("base_seed"), int) and isinstance(f.get("nu_mode"), str) and isinstance(
+        f.get("generator_version"), str) and isinstance(f.get("rejected_seeds"), list) and all(
+        isinstance(x, int) for x in f["rejected_seeds"])
     if not ok:
-        raise where.error(META_KEY, "malformed (expected seed, youngs_modulus, params and file entries)")
+        raise where.error(META_KEY, "malformed (expected seed, youngs_modulus, params and file entries as "
+                          "export-pickles writes them)")
     return meta
 
 
@@ -410,10 +416,8 @@ def _file_attrs(records: list[_Record], others: list[_Record]) -> dict[str, Any]
     if pool and len(files) == len(pool):
         f = files[0]
         shared = ("base_seed", "nu_mode", "generator_version")
-        if all(g == f if records else all(g.get(k) == f.get(k) for k in shared) for g in files):
-            return {"base_seed": int(f.get("base_seed", -1)), "nu_mode": str(f.get("nu_mode", "imported")),
-                    "generator_version": str(f.get("generator_version", IMPORTED_VERSION)),
-                    "rejected_seeds": [int(x) for x in f.get("rejected_seeds", [])] if records else []}
+        if all(g == f if records else all(g[k] == f[k] for k in shared) for g in files):
+            return {**{k: f[k] for k in shared}, "rejected_seeds": list(f["rejected_seeds"]) if records else []}
     return {"base_seed": -1, "nu_mode": "imported", "generator_version": IMPORTED_VERSION, "rejected_seeds": []}
 
 
@@ -536,11 +540,18 @@ def _both_directions(edges: np.ndarray) -> np.ndarray:
     return np.concatenate([edges, edges[:, ::-1]]).astype(np.int64)
 
 
-def _stored_clouds(g: h5py.Group) -> PointClouds | None:
+def _stored_clouds(g: h5py.Group, frames: int) -> PointClouds | None:
+    """The point clouds an import stored in trajectory group ``g`` (``frames`` = T+1), or None."""
     if "point_cloud" not in g:
         return None
-    colors = g["point_cloud_colors"][()] if "point_cloud_colors" in g else None
-    return PointClouds(g["point_cloud"][()], g["point_cloud_offsets"][()], colors)
+    pc = PointClouds(g["point_cloud"][()], g["point_cloud_offsets"][()],
+                     g["point_cloud_colors"][()] if "point_cloud_colors" in g else None)
+    off = pc.offsets
+    if off.shape != (frames + 1,) or off[0] != 0 or off[-1] != len(pc.points) or (np.diff(off) < 0).any() or (
+            pc.colors is not None and len(pc.colors) != len(pc.points)):
+        raise DatasetError(f"{g.file.filename}: group {g.name}: point_cloud_offsets do not match the "
+                           f"{frames} frames or the {len(pc.points)} points")
+    return pc
 
 
 def _sampled_clouds(tr: Trajectory, index: int, seed: int, with_colors: bool) -> PointClouds:
@@ -623,7 +634,7 @@ def export_pickles(
         with h5py.File(f.path, "r") as h:
             for i in range(len(f)):
                 tr = f.read(i, h)
-                clouds = _stored_clouds(h[f"traj_{i:05d}"])
+                clouds = _stored_clouds(h[f"traj_{i:05d}"], tr.num_steps + 1)
                 if clouds is None and point_clouds:
                     clouds = _sampled_clouds(tr, i, seed, lay.colors is not None)
                 items.append(_trajectory_dict(tr, clouds if point_clouds else None, file_meta))
