@@ -89,8 +89,11 @@ def cmd_import(args: argparse.Namespace) -> int:
     report = import_pickles(args.format_dir, args.task, args.out, name=args.name, truncate=args.truncate,
                             rel_tol=args.tolerance)
     for split, p in report.paths.items():
-        ignored = report.ignored_keys[split]
-        note = f"  (ignored keys: {', '.join(ignored)})" if ignored else ""
+        unknown = report.unknown_keys[split]
+        visual = [k for k in report.ignored_keys[split] if k not in unknown]
+        notes = [f"unknown keys ignored: {', '.join(unknown)}"] * bool(unknown)
+        notes += [f"visual-only keys not stored: {', '.join(visual)}"] * bool(visual)
+        note = f"  ({'; '.join(notes)})" if notes else ""
         print(f"{split}: {p}  {report.counts[split]} trajectories from {report.sources[split].name}{note}")
     if report.truncated_to is not None:
         print(f"all trajectories truncated to {report.truncated_to} steps")

@@ -228,6 +228,7 @@ def test_hand_built_reference_pickles_import_and_train(task, tmp_path):
         assert tr.collider_pos.shape == (9, 1, 3) and tr.youngs_modulus == 10e3
         assert report.ignored_keys["test"] == ["frame_rate", "grasping_position", "gripper_mesh_positions",
                                                "gripper_mesh_triangles"]
+        assert report.unknown_keys["test"] == ["frame_rate"]
         assert report.sources["val"].name == "tissue_manipulation_eval.pkl"
     raw = pickle.loads(report.sources["test"].read_bytes())[0]
     points = "pcd_points" if task == "plate" else "tissue_pcd_points"
@@ -242,6 +243,13 @@ def test_hand_built_reference_pickles_import_and_train(task, tmp_path):
     cfg = replace(MICRO, data=replace(MICRO.data, task=task))
     r = train(cfg, tmp_path / "data", tmp_path / "run", seed=0, progress=False, log=lambda s: None)
     assert r.steps == 2 and np.isfinite(r.best_val)
+
+
+def test_cli_lists_the_keys_it_ignores(tmp_path, capsys):
+    src = _write_reference(tmp_path / "ref", "tissue", steps=2, n=(1, 1, 1))
+    assert cli.main(["import", str(src), "--task", "tissue", "--out", str(tmp_path / "data")]) == 0
+    test_line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("test:")][0]
+    assert "unknown keys ignored: frame_rate; visual-only keys not stored: grasping_position, " in test_line
 
 
 def test_cli_import_and_export_pickles(tmp_path, capsys):
@@ -363,7 +371,8 @@ MALFORMED = {
     "missing key": (lambda d: d.pop("triangles_grid"), r"trajectory 1: missing keys \['triangles_grid'\]"),
     "length": (lambda d: [d.__setitem__(k, d[k] + d[k][-1:]) for k in ("nodes_grid", "nodes_collider", "pcd_points",
                                                                        "pcd_colors")],
-               r"different lengths \(3, 4 steps"),
+               r"different lengths \(3, 4 steps; 3 steps: 3 \(first: deformable_plate_train.pkl trajectory 0\); "
+               r"4 steps: 1 \(first: deformable_plate_train.pkl trajectory 1\)\)"),
 }
 
 
@@ -411,8 +420,8 @@ def test_a_failed_write_leaves_no_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(convert_mod, "_write_clouds", fail_on_test)
     with pytest.raises(OSError, match="disk full"):
-        import_pickles(src, "plate", tmp_path / "out")
-    _no_output(tmp_path / "out")
+        import_pickles(src, "plate", tmp_path / "out" / "new")
+    assert list((tmp_path / "out").iterdir()) == []  # not even the folder it made
 
 
 def test_a_gripper_no_node_follows_is_reported(tmp_path):

@@ -12,7 +12,7 @@ import json
 import os
 import pickle
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -154,12 +154,16 @@ class PointClouds:
 
 @dataclass
 class ImportReport:
-    """What :func:`import_pickles` did: written files, sources, keys it ignored, truncation and warnings."""
+    """What :func:`import_pickles` did: written files, sources, keys it ignored, truncation and warnings.
+
+    ``ignored_keys``: per split, every key not stored (``unknown_keys``: those the reference layout does not
+    name either; the others are its visual-only keys)."""
 
     paths: dict[str, Path]
     sources: dict[str, Path]
     counts: dict[str, int]
     ignored_keys: dict[str, list[str]]
+    unknown_keys: dict[str, list[str]]
     truncated_to: int | None = None
     warnings: list[str] = field(default_factory=list)
 
@@ -421,6 +425,23 @@ def _file_attrs(records: list[_Record], others: list[_Record]) -> dict[str, Any]
     return {"base_seed": -1, "nu_mode": "imported", "generator_version": IMPORTED_VERSION, "rejected_seeds": []}
 
 
+def _make_folder(folder: Path) -> bool:
+    """Create ``folder`` (and its parents) if needed; True if this call created it."""
+    existed = folder.is_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    return not existed
+
+
+def _remove_partial(paths: Iterable[Path], created: Path | None) -> None:
+    """Remove the temporary files a write left (none after a success), and ``created``, the folder the write
+    made, if nothing else is in it."""
+    for p in paths:
+        if p.exists():
+            p.unlink()
+    if created is not None and not any(created.iterdir()):
+        created.rmdir()
+
+
 def _write_clouds(path: Path, clouds: Sequence[PointClouds | None]) -> None:
     with h5py.File(path, "r+") as f:
         for i, pc in enumerate(clouds):
@@ -462,16 +483,18 @@ def import_pickles(
         records[split], keys[split], shas[split] = _read_split(path, task)
     ignored = {s: [k for k in keys[s] if k not in lay.known] for s in SPLITS}
     report = ImportReport(paths={}, sources=sources, counts={s: len(records[s]) for s in SPLITS},
-                          ignored_keys=ignored)
+                          ignored_keys=ignored,
+                          unknown_keys={s: [k for k in ignored[s] if not lay.is_visual(k)] for s in SPLITS})
     lengths = sorted({r.traj.num_steps for rs in records.values() for r in rs})
     if len(lengths) > 1:
         if not truncate:
-            examples = [f"{sources[s].name} trajectory {i}: {r.traj.num_steps}"
-                        for s in SPLITS for i, r in enumerate(records[s])][:6]
-            raise InteropError(
-                f"trajectories of different lengths ({', '.join(map(str, lengths))} steps; {'; '.join(examples)}"
-                f", ...): one data set needs one length; pass --truncate (truncate=True) to cut all to {lengths[0]}"
-            )
+            where = [(r.traj.num_steps, f"{sources[s].name} trajectory {i}")
+                     for s in SPLITS for i, r in enumerate(records[s])]
+            seen = "; ".join(f"{t} steps: {sum(1 for u, _ in where if u == t)} (first: "
+                             f"{next(w for u, w in where if u == t)})" for t in lengths)
+            raise InteropError(f"trajectories of different lengths ({', '.join(map(str, lengths))} steps; {seen}): "
+                               f"one data set needs one length; pass --truncate (truncate=True) to cut all to "
+                               f"{lengths[0]}")
         t = lengths[0]
         report.truncated_to = t
         for rs in records.values():
@@ -490,13 +513,13 @@ def import_pickles(
         raise InteropError(f"{Path(format_dir)}: all three splits are empty")
     norm = Normalization.fit(train)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    created = _make_folder(out)
     partial: dict[str, Path] = {}
     try:
         for split in SPLITS:
             fattrs = _file_attrs(records[split], [r for rs in records.values() for r in rs])
             provenance = {
-                "generator_version": fattrs["generator_version"],
+                "generator_version": fattrs["generator_version"],  # replaces the one write_trajectories sets
                 "source_format": SOURCE_FORMAT,
                 "source_file": str(sources[split].resolve()),
                 "source_sha256": shas[split],
@@ -517,9 +540,7 @@ def import_pickles(
             report.paths[split] = out / f"{task}_{split}.h5"
             os.replace(partial[split], report.paths[split])
     finally:
-        for p in partial.values():
-            if p.exists():
-                p.unlink()
+        _remove_partial(partial.values(), out if created else None)
     return report
 
 
@@ -640,7 +661,7 @@ def export_pickles(
                 items.append(_trajectory_dict(tr, clouds if point_clouds else None, file_meta))
         payload[split] = items
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    created = _make_folder(out)
     partial: dict[str, Path] = {}
     paths: dict[str, Path] = {}
     try:
@@ -653,7 +674,5 @@ def export_pickles(
             paths[split] = out / f"{name}_{val_name if split == 'val' else split}.pkl"
             os.replace(partial[split], paths[split])
     finally:
-        for p in partial.values():
-            if p.exists():
-                p.unlink()
+        _remove_partial(partial.values(), out if created else None)
     return paths
