@@ -325,6 +325,16 @@ def test_numpy1_names_and_torch_tensors_are_read(tmp_path):
         assert isinstance(got[0], np.ndarray) and np.array_equal(got[0], t.numpy()) and got[1].dtype == np.int64
 
 
+def test_python2_numpy_pickles_are_read(tmp_path):
+    """Protocol 2 as Python 2 wrote it: numpy.core names, the array's bytes as a Python 2 str."""
+    raw = np.arange(4.0).tobytes()
+    p = tmp_path / "py2.pkl"
+    p.write_bytes(b"\x80\x02cnumpy.core.multiarray\n_reconstruct\nq\x00cnumpy\nndarray\nq\x01K\x00\x85q\x02U\x01b"
+                  b"\x87q\x03Rq\x04(K\x01K\x04\x85cnumpy\ndtype\nU\x02f8K\x00K\x01\x87Rq\x05(K\x03U\x01<NNN"
+                  b"J\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tbI00\nT" + len(raw).to_bytes(4, "little") + raw + b"tb.")
+    assert np.array_equal(safe_load(p)[0], np.arange(4.0))
+
+
 def test_torch_tensor_trajectories_import(tmp_path):
     numpy_nodes = []
 

@@ -173,7 +173,7 @@ class _RestrictedUnpickler(pickle.Unpickler):
 
     def __init__(self, file: BinaryIO, *, persistent: Callable[[Any], Any] | None = None,
                  torch_nested: bool = False) -> None:
-        super().__init__(file)
+        super().__init__(file, encoding="latin1")  # Python 2 str of numpy's array bytes, as numpy advises
         self._persistent = persistent
         self._torch_nested = torch_nested
 
@@ -231,7 +231,7 @@ def safe_load(path: str | os.PathLike) -> tuple[Any, str]:
             obj = _RestrictedUnpickler(buffered).load()
         except UnsafePickleError as e:
             raise UnsafePickleError(f"{path}: {e}") from None
-        except (pickle.UnpicklingError, EOFError, ValueError, TypeError, OverflowError, MemoryError) as e:
+        except Exception as e:  # whatever a malformed file makes the opcodes or the allowed callables raise
             raise ValueError(f"{path}: not a readable pickle: {type(e).__name__}: {e}") from None
         extra = len(buffered.read())  # bytes after STOP (read ahead or still in the file), hashed on the way
     if extra:
