@@ -107,7 +107,7 @@ def cmd_export_pickles(args: argparse.Namespace) -> int:
     from ltsgns_pyro.data.interop import export_pickles
 
     paths = export_pickles(args.dir, args.out, task=args.task, name=args.name, val_name=args.val_name,
-                           point_clouds=not args.no_point_clouds, seed=args.seed)
+                           point_clouds=not args.no_point_clouds, seed=args.seed, metadata=not args.no_metadata)
     for split, p in paths.items():
         print(f"{split}: {p}")
     return 0
@@ -313,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--no-point-clouds", action="store_true", help="write no point clouds (default: the stored ones, "
                    "else drawn by the project's sampler)")
     w.add_argument("--seed", type=int, default=0, help="seed of drawn point clouds")
+    w.add_argument("--no-metadata", action="store_true", help="leave out the per-trajectory 'ltsgns' entry (seed, E, "
+                   "scene parameters) that lets `ltsgns import` restore the files exactly")
     w.set_defaults(func=cmd_export_pickles)
     return p
 

@@ -119,8 +119,9 @@ def test_exported_pickles_have_the_reference_layout(plate_h5, tissue_h5, tmp_pat
     t = pickle.loads(export_pickles(tissue_h5, tmp_path / "tissue")["train"].read_bytes())[0]
     assert t["tissue_mesh_positions"][0].shape == (361, 3) and t["gripper_position"][0].shape == (1, 3)
     assert t["tissue_pcd_points"][0].shape == (850, 3) and "pcd_colors" not in t
-    none = pickle.loads(export_pickles(tissue_h5, tmp_path / "bare", point_clouds=False)["val"].read_bytes())[0]
-    assert "tissue_pcd_points" not in none
+    bare = export_pickles(tissue_h5, tmp_path / "bare", point_clouds=False, metadata=False)["val"]
+    assert sorted(pickle.loads(bare.read_bytes())[0]) == ["gripper_position", "poisson_ratio", "tissue_mesh_edges",
+                                                          "tissue_mesh_positions", "tissue_mesh_triangles"]
 
 
 # --- hand-built files in the reference layout ---------------------------------------------------------------

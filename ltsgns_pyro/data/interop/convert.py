@@ -591,7 +591,7 @@ def _sampled_clouds(tr: Trajectory, index: int, seed: int, with_colors: bool) ->
     return PointClouds.from_frames(frames, colors)
 
 
-def _trajectory_dict(tr: Trajectory, clouds: PointClouds | None, file_meta: dict[str, Any]) -> dict[str, Any]:
+def _trajectory_dict(tr: Trajectory, clouds: PointClouds | None, file_meta: dict[str, Any] | None) -> dict[str, Any]:
     lay = LAYOUTS[tr.task]
     d: dict[str, Any] = {
         lay.mesh: [np.array(x) for x in tr.mesh_pos],
@@ -608,8 +608,9 @@ def _trajectory_dict(tr: Trajectory, clouds: PointClouds | None, file_meta: dict
         if lay.colors is not None:  # the reference loader reads colours with the points: zeros if none stored
             d[lay.colors] = clouds.color_frames() or [np.zeros((len(p), 3)) for p in clouds.frames()]
     d[NU_KEY] = float(tr.poisson_ratio)
-    d[META_KEY] = {"seed": int(tr.seed), "youngs_modulus": float(tr.youngs_modulus), "params": dict(tr.params),
-                   "file": file_meta}
+    if file_meta is not None:
+        d[META_KEY] = {"seed": int(tr.seed), "youngs_modulus": float(tr.youngs_modulus), "params": dict(tr.params),
+                       "file": file_meta}
     return d
 
 
@@ -622,6 +623,7 @@ def export_pickles(
     val_name: str = "val",
     point_clouds: bool = True,
     seed: int = 0,
+    metadata: bool = True,
 ) -> dict[str, Path]:
     """Write ``data_dir/{task}_{train,val,test}.h5`` as reference-format pickles ``out_dir/{name}_{split}.pkl``.
 
@@ -629,8 +631,9 @@ def export_pickles(
     point clouds: those stored in the file (an imported data set), else drawn by the project's sampler with
     the family's points per cloud (``point_clouds=False``: none). ``val_name="eval"`` names the validation
     file as GGNS does. Each trajectory also carries :data:`META_KEY` (seed, E, scene parameters, file
-    attributes), which the reference loaders ignore and :func:`import_pickles` restores. Files are written to
-    temporary names and renamed once all three are complete.
+    attributes), which the reference loaders do not read and :func:`import_pickles` restores
+    (``metadata=False``: left out). Files are written to temporary names and renamed once all three are
+    complete.
     """
     d = Path(data_dir)
     if task is None:
@@ -658,7 +661,7 @@ def export_pickles(
                 clouds = _stored_clouds(h[f"traj_{i:05d}"], tr.num_steps + 1)
                 if clouds is None and point_clouds:
                     clouds = _sampled_clouds(tr, i, seed, lay.colors is not None)
-                items.append(_trajectory_dict(tr, clouds if point_clouds else None, file_meta))
+                items.append(_trajectory_dict(tr, clouds if point_clouds else None, file_meta if metadata else None))
         payload[split] = items
     out = Path(out_dir)
     created = _make_folder(out)
