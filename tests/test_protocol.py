@@ -219,3 +219,15 @@ def test_protocol_table_errors_name_the_key():
         experiment_from_dict({"task": "plate", "train_wall_s": 10.0, "protocol": {}}, "x.toml")
     with pytest.raises(ValueError, match="lrs"):
         experiment_from_dict({"task": "plate", "protocol": {"lrs": ["a"]}}, "x.toml")
+
+
+def test_a_single_candidate_needs_no_tuning_run(tmp_path):
+    cfg = load_experiment(ROOT / "experiments" / "plate_paper.toml")
+    assert tuning_cells(cfg) == []
+    assert chosen(cfg, "ltsgns", tmp_path) == {"lr": 5e-4}
+    assert chosen(cfg, "mgn", tmp_path) == {"lr": 5e-4, "noise": 1e-2}
+    sanity_gate(cfg, "mgn", tmp_path)  # nothing was tuned, so there is no tuning run to read
+    from ltsgns_pyro.experiment.protocol import baseline_config, ltsgns_config
+
+    assert ltsgns_config(cfg, 5e-4).model.latent == 128 and ltsgns_config(cfg, 5e-4).model.repeats == 2
+    assert baseline_config(cfg, "mgn", 0, 5e-4, 1e-2).mgn.repeats == 1  # each method's own paper network

@@ -102,9 +102,10 @@ class ProtocolSpec:
         cpu_minutes: the CPU budget the step counts stand for.
         validations: validations per budget (every ``steps // validations`` steps).
         val_trajectories: validation trajectories (the first n of the split).
-        lrs: learning-rate candidates; mgn_noise: MGN / MGN(M) training-noise σ candidates.
+        lrs: learning-rate candidates; mgn_noise: MGN / MGN(M) training-noise σ candidates (a single candidate
+            of both is used without tuning runs, and without the sanity gate, which reads them).
         tune_fraction, tune_seed: tuning runs train ``tune_fraction`` of the budget with this seed.
-        latent, num_blocks, repeats, decoder_hidden: the network of every method.
+        latent, num_blocks, repeats, decoder_hidden: the network of every method (0 keeps each method's own).
         decoder_init_scale: initial decoder output scale of LTS-GNS and MGN(MP).
         num_anchors: training anchors per trajectory of LTS-GNS and MGN(MP).
         checkpoint_every: θ steps between training checkpoints.
@@ -153,8 +154,8 @@ class ProtocolSpec:
             "lrs non-empty, each > 0": bool(self.lrs) and min(self.lrs) > 0,
             "mgn_noise non-empty, each >= 0": bool(self.mgn_noise) and min(self.mgn_noise) >= 0,
             "0 < tune_fraction <= 1": 0 < self.tune_fraction <= 1,
-            "latent, num_blocks, repeats, decoder_hidden >= 1":
-                min(self.latent, self.num_blocks, self.repeats, self.decoder_hidden) >= 1,
+            "latent, num_blocks, repeats, decoder_hidden >= 0":
+                min(self.latent, self.num_blocks, self.repeats, self.decoder_hidden) >= 0,
             "decoder_init_scale > 0": self.decoder_init_scale > 0,
             "num_anchors >= 1": self.num_anchors >= 1,
             "checkpoint_every >= 1": self.checkpoint_every >= 1,

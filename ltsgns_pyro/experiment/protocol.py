@@ -93,10 +93,17 @@ def tuning_cells(cfg: ExperimentConfig) -> list[Cell]:
     out = []
     for m in cfg.methods:
         if m in ("mgn", "mgn-m"):
-            out += [Cell("tune", m, p.tune_seed, middle(p.lrs), s) for s in p.mgn_noise]
-        else:
+            if len(p.mgn_noise) > 1 or len(p.lrs) > 1:
+                out += [Cell("tune", m, p.tune_seed, middle(p.lrs), s) for s in p.mgn_noise]
+        elif len(p.lrs) > 1:
             out += [Cell("tune", m, p.tune_seed, lr) for lr in p.lrs]
     return out
+
+
+def tuned(cfg: ExperimentConfig, method: str) -> bool:
+    """Whether the method has more than one candidate (a single one is used without a tuning run)."""
+    p = cfg.protocol
+    return len(p.lrs) > 1 or (method in ("mgn", "mgn-m") and len(p.mgn_noise) > 1)
 
 
 def second_stage(cfg: ExperimentConfig, method: str, out: Path) -> list[Cell] | None:
@@ -114,6 +121,8 @@ def second_stage(cfg: ExperimentConfig, method: str, out: Path) -> list[Cell] | 
 
 def _best_of(cells: list[Cell], out: Path) -> Cell | None:
     """The cell with the lowest best validation MSE (earlier on ties); None unless all are finished."""
+    if len(cells) == 1 and not read_cell(out, cells[0].key):  # a single candidate: nothing to choose, no run
+        return cells[0]
     vals = []
     for c in cells:
         doc = read_cell(out, c.key)
@@ -130,7 +139,7 @@ def chosen(cfg: ExperimentConfig, method: str, out: Path) -> dict[str, float] | 
         rest = second_stage(cfg, method, out)
         if rest is None:
             return None
-        noise = rest[0].noise if rest else None
+        noise = _best_of([Cell("tune", method, p.tune_seed, middle(p.lrs), s) for s in p.mgn_noise], out).noise
         cells = sorted([Cell("tune", method, p.tune_seed, middle(p.lrs), noise), *rest], key=lambda c: c.lr)
     else:
         cells = [Cell("tune", method, p.tune_seed, lr) for lr in p.lrs]
@@ -147,7 +156,7 @@ class SanityGateFailed(RuntimeError):
 def sanity_gate(cfg: ExperimentConfig, method: str, out: Path) -> None:
     """Refuse the grid runs of ``method`` unless its chosen tuning run beats "nothing moves" on validation."""
     hyper = chosen(cfg, method, out)
-    if hyper is None or not cfg.protocol.sanity_gate:
+    if hyper is None or not cfg.protocol.sanity_gate or not tuned(cfg, method):
         return
     p = cfg.protocol
     key = Cell("tune", method, p.tune_seed, hyper["lr"], hyper.get("noise")).key
@@ -171,12 +180,16 @@ def read_cell(out: Path, key: str) -> dict[str, Any] | None:
 # ---------------------------------------------------------------------------------------------- method configs
 
 
+def network(p: ProtocolSpec) -> dict[str, int]:
+    """The protocol's network fields that are set (0 keeps the method's own)."""
+    return {k: v for k in ("latent", "num_blocks", "repeats", "decoder_hidden") if (v := getattr(p, k))}
+
+
 def ltsgns_config(cfg: ExperimentConfig, lr: float):
     """The LTS-GNS run config under the protocol (network, anchors, learning rate; mesh context in training)."""
     p = cfg.protocol
     rc = cfg.ltsgns
-    model = replace(rc.model, latent=p.latent, num_blocks=p.num_blocks, repeats=p.repeats,
-                    decoder_hidden=p.decoder_hidden, decoder_init_scale=p.decoder_init_scale)
+    model = replace(rc.model, **network(p), decoder_init_scale=p.decoder_init_scale)
     data = replace(rc.data, context="mesh", num_anchors=p.num_anchors, max_val_trajectories=p.val_trajectories)
     train = replace(rc.train, lr=lr, validate_every=0, max_wall_s=0.0, checkpoint_every_steps=p.checkpoint_every,
                     epochs=10**6)
@@ -192,8 +205,7 @@ def baseline_config(cfg: ExperimentConfig, method: str, seed: int, lr: float, no
 
     p = cfg.protocol
     bc = preset(f"{method}-{cfg.task}-{cfg.baselines.size}")
-    mgn = replace(bc.mgn, latent=p.latent, num_blocks=p.num_blocks, repeats=p.repeats,
-                  decoder_hidden=p.decoder_hidden, **({} if noise is None else {"noise_std": noise}))
+    mgn = replace(bc.mgn, **network(p), **({} if noise is None else {"noise_std": noise}))
     mp = replace(ltsgns_config(cfg, lr).model)
     return replace(bc, mgn=mgn, mp=mp, lr=lr, seed=seed, max_wall_s=None, num_anchors=p.num_anchors,
                    checkpoint_every=p.checkpoint_every, log_every=min(bc.log_every, p.checkpoint_every))
