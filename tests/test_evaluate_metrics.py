@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -57,3 +58,29 @@ def test_a_calibrated_predictor_scores_the_nominal_coverage_whatever_the_draw_co
     cov = float(interval_coverage(draws, truth, torch.arange(2)).mean())
     nominal = interval_ranks(num_draws)[2]
     assert abs(cov - nominal) < 4 * math.sqrt(nominal * (1 - nominal) / 2000)  # tasks independent, 5 nodes each
+
+
+def test_the_full_predictive_is_compared_with_a_noisy_observation():
+    # a perfect latent model (draws = truth) with observation noise σ: the full predictive covers a noisy
+    # observation at the nominal rate; against the noise-free truth it would cover (almost) everything
+    from fakes import fake_plate
+
+    from ltsgns_pyro.evaluate import NothingMovesPredictor, evaluate
+    from ltsgns_pyro.evaluate.predictor import Prediction
+    from ltsgns_pyro.tasks import TaskSet
+
+    trajs = [fake_plate(seed) for seed in range(4)]
+    tasks = TaskSet(trajs)
+
+    class Exact:
+        name = "exact"
+
+        def __call__(self, batch, num_samples):
+            truth = torch.as_tensor(np.stack([trajs[int(i)].mesh_pos for i in batch.traj_index]), dtype=torch.float32)
+            draws = truth[None].expand(199, *truth.shape).clone()
+            return Prediction(truth, truth, draws, 0.0, 0.0, noise_sigma=0.05)
+
+    row = evaluate([Exact(), NothingMovesPredictor()], tasks, [2]).row("exact", 2)
+    assert row["coverage_nominal"] == pytest.approx(0.9)
+    assert row["coverage90_latent"] == 1.0  # the draws equal the truth
+    assert abs(row["coverage90"] - 0.9) < 0.02

@@ -231,3 +231,45 @@ def test_a_single_candidate_needs_no_tuning_run(tmp_path):
 
     assert ltsgns_config(cfg, 5e-4).model.latent == 128 and ltsgns_config(cfg, 5e-4).model.repeats == 2
     assert baseline_config(cfg, "mgn", 0, 5e-4, 1e-2).mgn.repeats == 1  # each method's own paper network
+
+
+def test_a_diverging_candidate_is_recorded_and_never_chosen(cfg, data_dir, tmp_path, monkeypatch):
+    from ltsgns_pyro.experiment.protocol import DivergedError
+
+    real = Trainer.train_to
+
+    def train_to(self, steps):
+        if self.lr == 2e-3:
+            raise DivergedError("non-finite loss")
+        return real(self, steps)
+
+    monkeypatch.setattr(Trainer, "train_to", train_to)
+    for c in [c for c in tuning_cells(cfg) if c.method == "ltsgns"]:
+        doc = run_cell(cfg, c, data_dir, tmp_path, lambda s: None)
+        assert ("diverged" in doc) == (c.lr == 2e-3) and math.isfinite(doc["best_val"]) == (c.lr != 2e-3)
+    assert chosen(cfg, "ltsgns", tmp_path) == {"lr": 1e-3}
+    # a non-finite validation is the worst score: never selected, never snapshotted
+    scores = iter([float("nan"), 2.0])
+    monkeypatch.setattr(Trainer, "train_to", real)
+    monkeypatch.setattr(Trainer, "validate", lambda self: next(scores))
+    state = train_with_validation(Trainer(cfg, "mgn", 0, 1e-3, 1e-3, Path(data_dir), tmp_path / "n"), 4, 2,
+                                  lambda s: None)
+    assert best_up_to(state["validations"], 2) is None and best_up_to(state["validations"], 4)["step"] == 4
+
+
+def test_crossed_bootstrap_keeps_the_trajectory_effect_shared_by_seeds():
+    # every seed sees the same per-trajectory ratio: resampling trajectories per seed would average it away
+    rng = np.random.default_rng(1)
+    effect = rng.lognormal(0, 0.5, size=60)
+    b = {s: {t: 1.0 for t in range(60)} for s in range(5)}
+    a = {s: {t: float(effect[t] * rng.lognormal(0, 0.05)) for t in range(60)} for s in range(5)}
+    r, lo, hi, n = ratio_interval(a, b)
+    se = effect.std() / np.sqrt(60)  # the trajectory effect's standard error, not divided by the seeds
+    assert n == 5 and hi - lo > 3 * se
+
+
+def test_claims_summary_pairs_point_clouds_on_their_trajectories():
+    # mesh on 4 trajectories, point clouds on the first 2: the ratio uses the common 2 only
+    mesh = {0: {0: 1.0, 1: 1.0, 2: 100.0, 3: 100.0}}
+    pc = {0: {0: 2.0, 1: 2.0}}
+    assert ratio_interval(pc, mesh)[0] == pytest.approx(2.0)

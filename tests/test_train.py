@@ -331,9 +331,10 @@ def test_a_step_budget_stops_mid_epoch_and_grows_on_resume_to_the_same_run(data_
     assert not (tmp_path / "ref" / "best.pt").exists()  # validate_every = 0: no validation at the stop
     train(replace(cfg, train=replace(cfg.train, max_steps=4)), data_dir, tmp_path / "run", progress=False,
           log=lambda s: None)
-    again = train(replace(cfg, train=replace(cfg.train, max_steps=4)), data_dir, tmp_path / "run", resume=True,
-                  progress=False, log=lambda s: None)
-    assert again.steps == 4  # a finished step budget resumed does nothing more
+    other_eval = replace(cfg.eval, iters=cfg.eval.iters + 1, calibration_samples=199)  # test-time settings only
+    again = train(replace(cfg, train=replace(cfg.train, max_steps=4), eval=other_eval), data_dir, tmp_path / "run",
+                  resume=True, progress=False, log=lambda s: None)
+    assert again.steps == 4  # a finished step budget resumed does nothing more, whatever the eval section says
     res = train(replace(cfg, train=replace(cfg.train, max_steps=7)), data_dir, tmp_path / "run", resume=True,
                 progress=False, log=lambda s: None)
     assert res.steps == 7

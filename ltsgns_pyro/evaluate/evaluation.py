@@ -101,9 +101,10 @@ def evaluate(
     """Evaluate every predictor at every C on all trajectories of ``tasks`` (anchor 0, full ground truth).
 
     Calibration of a method with predictive draws (``Prediction.draws``, the latent spread ŷ(z), z ~ q): the
-    central-90 % coverage of the latent draws alone (``coverage90_latent``) and of the full predictive
-    ŷ(z) + σ·ε (``coverage90``, σ = ``Prediction.noise_sigma``, ε seeded per (seed, C, batch)), both against the
-    noise-free truth, beside the exact nominal of the draw count (``coverage_nominal``, :func:`interval_ranks`;
+    central-90 % coverage of the latent draws alone against the noise-free truth (``coverage90_latent``) and of
+    the full predictive ŷ(z) + σ·ε against a noisy observation of the truth, y + σ·ε' (``coverage90``,
+    σ = ``Prediction.noise_sigma``, ε and ε' seeded per (seed, C, batch); a calibrated predictive scores the
+    nominal on both), beside the exact nominal of the draw count (``coverage_nominal``, :func:`interval_ranks`;
     NaN below :data:`MIN_CALIBRATION_DRAWS` draws).
     ``rollout_mse_pp_mean`` is NaN unless ``samples >= PP_MEAN_MIN_SAMPLES``."""
     result = EvalResult(steps=list(range(tasks.num_steps + 1)))
@@ -137,10 +138,13 @@ def evaluate(
                     if draws.shape[0] >= MIN_CALIBRATION_DRAWS:
                         nominal = interval_ranks(draws.shape[0])[2]
                         cov_latent.append(interval_coverage(draws, truth, steps, free=free))
-                        if sigma > 0:
+                        observed = truth
+                        if sigma > 0:  # the full predictive is that of a noisy observation: compare with one
                             g = torch.Generator().manual_seed(stream_seed(seed, Stream.PREDICT, 3, int(c), bi))
                             draws = draws + sigma * noisy * torch.randn(draws.shape, generator=g, dtype=draws.dtype)
-                        cov.append(interval_coverage(draws, truth, steps, free=free))
+                            eps = torch.randn(truth.shape, generator=g, dtype=draws.dtype)
+                            observed = truth.to(draws.dtype) + sigma * noisy * eps
+                        cov.append(interval_coverage(draws, observed, steps, free=free))
                 inf_s += out.inference_s
                 pred_s += out.prediction_s
                 idx = (batch.traj_index == example_traj).nonzero()
@@ -208,9 +212,10 @@ def write_results(
         "meta": meta or {},
         "notes": "MSE on all mesh nodes in normalised coordinates; rollout MSE over steps 1..T (t = 0 excluded); "
         "mean/std over trajectories; prescribed nodes follow their recorded path for every method (boundary "
-        "condition), so they add 0 to every MSE; coverage90 = fraction of true (noise-free) coordinates of the free "
+        "condition), so they add 0 to every MSE; coverage90 = fraction of observed coordinates of the free "
         "(not prescribed) nodes inside the central 90 % interval of the full predictive draws (posterior samples "
-        "+ observation noise σ), coverage90_latent the same for the posterior samples alone, coverage_nominal the "
+        "+ observation noise σ) compared with a noisy observation of the truth (+ independent noise σ), "
+        "coverage90_latent the posterior samples alone against the noise-free truth, coverage_nominal the "
         "exact coverage of a calibrated predictor for that draw count (interval between order statistics); "
         "*_pp_mean: the posterior-predictive mean, NaN unless it averages >= 16 draws",
         "rows": result.rows,

@@ -5,11 +5,12 @@ every method and of "nothing moves" at every C. Outputs: ``OUT/results.csv`` (on
 type, C and metric; rebuilt from the cells), ``OUT/summary.md`` and ``OUT/figures/``.
 
 **Ratios** are ratios of means, ``mean(A) / mean(B)`` over seeds and test trajectories, oriented so that a ratio
-above 1 favours the claim. **Intervals** (95 %) come from a two-level bootstrap, paired: seeds are resampled,
-then the test trajectories, and the same resampled trajectories enter A and B (the same seed's runs of both
-methods, so a pairing over seeds as well). **Verdicts** read the interval: *holds* (it lies above 1), *fails*
-(below 1), *unresolved* (it contains 1), or *untested* when the claim's reference method does not beat "nothing
-moves" (its interval of reference / nothing moves does not lie below 1), *not measured* without the runs.
+above 1 favours the claim. **Intervals** (95 %) come from a paired bootstrap over the crossed seeds × test
+trajectories: each replicate resamples the seeds and, independently, one set of test trajectories used by every
+resampled seed and by both A and B (the same seed's runs of both methods, the same trajectories). **Verdicts**
+read the interval: *holds* (it lies above 1), *fails* (below 1), *unresolved* (it contains 1), or *untested* when
+the claim's reference method does not beat "nothing moves" (its interval of reference / nothing moves does not
+lie below 1), *not measured* without the runs.
 
 **Reference rows**: nothing moves; the material-blind oracle (per test trajectory the mean of the same scene
 simulated at every material, the best a predictor without ν can do in expectation), when its module is
@@ -65,19 +66,23 @@ def per_trajectory(cells: list[dict[str, Any]], mark: str = "1",
     return out
 
 
-def _common(a: dict[int, dict[int, float]], b: dict[int, dict[int, float]]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per common seed, the paired values of the common trajectories."""
-    pairs = []
-    for s in sorted(set(a) & set(b)):
-        trajs = sorted(set(a[s]) & set(b[s]))
-        if trajs:
-            pairs.append((np.array([a[s][t] for t in trajs]), np.array([b[s][t] for t in trajs])))
-    return pairs
+def _crossed(a: dict[int, dict[int, float]], b: dict[int, dict[int, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """``[S, T]`` arrays of the seeds both have and the trajectories every one of those seeds has in both."""
+    seeds = sorted(set(a) & set(b))
+    trajs = sorted(set.intersection(*(set(a[s]) & set(b[s]) for s in seeds))) if seeds else []
+    if not trajs:
+        return np.zeros((0, 0)), np.zeros((0, 0))
+    return (np.array([[a[s][t] for t in trajs] for s in seeds]), np.array([[b[s][t] for t in trajs] for s in seeds]))
 
 
 def ratio_interval(num: dict[int, dict[int, float]], den: dict[int, dict[int, float]], seed: int = 0,
                    n_boot: int = BOOTSTRAP) -> tuple[float, float, float, int]:
-    """``mean(num) / mean(den)`` with a paired two-level bootstrap 95 % interval; also the number of seeds.
+    """``mean(num) / mean(den)`` with a paired bootstrap 95 % interval; also the number of seeds.
+
+    Seeds and test trajectories are crossed (every seed's runs are scored on the same trajectories), so each
+    replicate resamples the seeds and, independently, one set of trajectories shared by all resampled seeds and
+    by numerator and denominator: the trajectory effect a seed shares with the others is not averaged away. With
+    few seeds (5: 126 distinct seed resamples) a percentile interval still errs on the narrow side.
 
     Example::
 
@@ -87,24 +92,22 @@ def ratio_interval(num: dict[int, dict[int, float]], den: dict[int, dict[int, fl
         >>> (r, lo, hi, n)
         (2.0, 2.0, 2.0, 2)
     """
-    pairs = _common(num, den)
-    if not pairs:
+    x, y = _crossed(num, den)
+    if x.size == 0:
         return float("nan"), float("nan"), float("nan"), 0
-    r = float(np.mean(np.concatenate([p[0] for p in pairs])) / np.mean(np.concatenate([p[1] for p in pairs])))
+    r = float(x.mean() / y.mean())
     rng = np.random.default_rng(seed)
-    boots = np.empty(n_boot)
-    for i in range(n_boot):
-        na = da = 0.0
-        nn = 0
-        for j in rng.integers(len(pairs), size=len(pairs)):
-            x, y = pairs[j]
-            idx = rng.integers(len(x), size=len(x))
-            na += x[idx].sum()
-            da += y[idx].sum()
-            nn += len(x)
-        boots[i] = na / da if da > 0 else np.nan
+    n_s, n_t = x.shape
+    si = rng.integers(n_s, size=(n_boot, n_s))
+    ti = rng.integers(n_t, size=(n_boot, n_t))
+    # sums over the resampled (seed, trajectory) grid: counts of each seed times the row sums at the drawn columns
+    cs = np.stack([np.bincount(row, minlength=n_s) for row in si])  # [n_boot, S]
+    ct = np.stack([np.bincount(row, minlength=n_t) for row in ti])  # [n_boot, T]
+    num_b = np.einsum("bs,st,bt->b", cs, x, ct)
+    den_b = np.einsum("bs,st,bt->b", cs, y, ct)
+    boots = np.where(den_b > 0, num_b / np.where(den_b > 0, den_b, 1), np.nan)
     lo, hi = np.nanpercentile(boots, [2.5, 97.5])
-    return r, float(lo), float(hi), len(pairs)
+    return r, float(lo), float(hi), n_s
 
 
 def mean_interval(vals: dict[int, dict[int, float]], seed: int = 0, n_boot: int = BOOTSTRAP) -> tuple[float, ...]:
@@ -347,12 +350,18 @@ def write_claims_summary(cfg: ExperimentConfig, out_dir: str | os.PathLike, data
     for d in sorted((d for d in cells if d["phase"] == "tune"), key=lambda d: (d["method"], d["key"])):
         lines.append(f"| {NAMES.get(d['method'], d['method'])} | {d['hyper']['lr']:g} | "
                      f"{d['hyper'].get('noise', '—')} | {d['steps']} | {d['best_val']:.4g} |")
-    lines += ["", "## Training (main runs)", "", "| run | lr | σ | θ steps | selected step | CPU min | wall min |",
+    if ("oracle", "mesh", 0) not in data:
+        lines += ["", "The material-blind oracle row is missing: its module (ltsgns_pyro.data.diagnostics) is not "
+                  "available in this checkout."]
+    lines += ["", "## Training (main runs; CPU minutes at the 1x budget, wall minutes of the whole run)", "",
+              "| run | lr | σ | θ steps | selected step | CPU min | wall min |",
               "|---|---|---|---|---|---|---|"]
     for d in sorted((d for d in cells if d["phase"] == "main"), key=lambda d: (d["method"], d["seed"])):
-        sel = d["test"]["1"]["selected_step"]
+        one = d["test"].get("1")
+        sel = one["selected_step"] if one else "— (" + d.get("diverged", "no finite validation") + ")"
+        cpu = one["train_cpu_s"] if one else d["train_cpu_s"]
         lines.append(f"| {d['key']} | {d['hyper']['lr']:g} | {d['hyper'].get('noise', '—')} | {d['steps']} | {sel} "
-                     f"| {d['train_cpu_s'] / 60:.1f} | {d['train_wall_s'] / 60:.1f} |")
+                     f"| {cpu / 60:.1f} | {d['train_wall_s'] / 60:.1f} |")
     figs = [figure_vs_context(data, cfg.contexts, cfg.task, out) if data else None,
             figure_learning_curves(cells, p.tune_seed, cfg.task, out),
             figure_budget(cells, p.tune_seed, cfg.task, 10 if 10 in cfg.contexts else max(cfg.contexts), out)]

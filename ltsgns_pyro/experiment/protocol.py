@@ -25,12 +25,14 @@ A grid with a ``[protocol]`` table runs this instead of the per-method budgets o
 Cells (:class:`Cell`) are resumable: training resumes from its checkpoint, the validation history lives in
 ``runs/KEY/protocol.json``, and a finished cell is ``cells/KEY.json`` (small; committed with the results, so a
 grid continued on a fresh machine skips it). Several processes may work on one grid: a cell is taken by creating
-``claims/KEY.claim`` (holding the pid; a claim whose process is gone is taken over).
+``claims/KEY.claim`` and holding an ``fcntl.flock`` on it (it ends with the process, so a killed process's cell is
+free again).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import time
@@ -70,6 +72,7 @@ def budget(p: ProtocolSpec, method: str) -> int:
 
 
 def validate_every(p: ProtocolSpec, method: str) -> int:
+    """Validation period in θ steps; every budget mark is validated too (:func:`train_with_validation`)."""
     return max(1, budget(p, method) // p.validations)
 
 
@@ -214,6 +217,10 @@ def baseline_config(cfg: ExperimentConfig, method: str, seed: int, lr: float, no
 # ------------------------------------------------------------------------------------------------ train + validate
 
 
+class DivergedError(RuntimeError):
+    """Training of a cell diverged (non-finite loss); the cell records it and ends."""
+
+
 @dataclass
 class Trainer:
     """Train one method in chunks to a step count, validate it, and hand out its checkpoint."""
@@ -245,7 +252,7 @@ class Trainer:
             rc = replace(rc, train=replace(rc.train, max_steps=steps))
             r = train(rc, self.data, self.train_dir, seed=self.seed, resume=True, progress=False, log=lambda s: None)
             if r.diverged:
-                raise RuntimeError(f"{self.method} seed {self.seed}: {r.diverged}")
+                raise DivergedError(f"{self.method} seed {self.seed}: {r.diverged}")
             return {"steps": r.steps, "cpu_s": r.cpu_s, "wall_s": r.train_s}
         from ltsgns_pyro.baselines import train_baseline
 
@@ -311,25 +318,36 @@ class Trainer:
         return float(res.rows[0]["rollout_mse"])
 
 
-def train_with_validation(trainer: Trainer, total: int, every: int, log: Callable[[str], None]) -> dict[str, Any]:
-    """Train to ``total`` steps, validating every ``every`` steps (and at ``total``); keeps a snapshot of every
+def train_with_validation(trainer: Trainer, total: int, every: int, log: Callable[[str], None],
+                          extra: tuple[int, ...] = ()) -> dict[str, Any]:
+    """Train to ``total`` steps, validating every ``every`` steps (and at ``total`` and the ``extra`` steps, the
+    budget marks: they fall on the schedule when the budget is a multiple of it); keeps a snapshot of every
     new best (``runs/KEY/snapshots/stepN.pt``). The history is ``runs/KEY/protocol.json``: a killed run resumes
     from it and the training checkpoint and ends as an uninterrupted one would."""
     state_path = trainer.run_dir / "protocol.json"
     state = json.loads(state_path.read_text()) if state_path.exists() else {"validations": []}
     snaps = trainer.run_dir / "snapshots"
     snaps.mkdir(parents=True, exist_ok=True)
-    marks = sorted({*range(every, total + 1, every), total})
+    marks = sorted({*range(every, total + 1, every), total, *(m for m in extra if 0 < m <= total)})
     done = {v["step"] for v in state["validations"]}
     best = min((v["val_mse"] for v in state["validations"]), default=float("inf"))
+    if state.get("diverged"):
+        return state
     for m in marks:
         if m in done:
             continue
-        info = trainer.train_to(m)
+        try:
+            info = trainer.train_to(m)
+        except (DivergedError, FloatingPointError) as e:  # a finding of this run: it stops, the cell is still done
+            state["diverged"] = f"step <= {m}: {e}"
+            write_text_atomic(state_path, json.dumps(state, indent=1) + "\n")
+            log(f"  diverged before step {m}: {e}")
+            return state
         if info["steps"] != m:
             raise RuntimeError(f"training stopped at step {info['steps']}, expected {m}")
         v0 = time.perf_counter()
         mse = trainer.validate()
+        mse = mse if math.isfinite(mse) else math.inf  # a blown-up rollout is the worst score, never a best
         entry = {"step": m, "val_mse": mse, "cpu_s": info["cpu_s"], "wall_s": info["wall_s"],
                  "val_s": time.perf_counter() - v0}
         if mse < best:  # a new best: keep this checkpoint (written before the history names it)
@@ -343,11 +361,11 @@ def train_with_validation(trainer: Trainer, total: int, every: int, log: Callabl
     return state
 
 
-def best_up_to(validations: list[dict[str, Any]], step: int) -> dict[str, Any]:
-    """The best-validated entry with ``step <= step`` (the earliest on ties)."""
-    eligible = [v for v in validations if v["step"] <= step]
+def best_up_to(validations: list[dict[str, Any]], step: int) -> dict[str, Any] | None:
+    """The best-validated entry with ``step <= step`` (the earliest on ties); None when none has a finite MSE."""
+    eligible = [v for v in validations if v["step"] <= step and math.isfinite(v["val_mse"])]
     if not eligible:
-        raise ValueError(f"no validation at or before step {step}")
+        return None
     return min(eligible, key=lambda v: (v["val_mse"], v["step"]))
 
 
@@ -398,19 +416,25 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, data: Path, out: Path, log: Call
         total = round(budget(p, cell.method) * max(scaling_marks(cfg, cell)))
     trainer = Trainer(cfg, cell.method, cell.seed, hyper["lr"], hyper.get("noise"), data, out / "runs" / cell.key)
     t0 = time.perf_counter()
-    state = train_with_validation(trainer, total, validate_every(p, cell.method), log)
+    marks = tuple(round(budget(p, cell.method) * m) for m in scaling_marks(cfg, cell)) if cell.phase == "main" else ()
+    state = train_with_validation(trainer, total, validate_every(p, cell.method), log, extra=marks)
     vals = state["validations"]
+    best = best_up_to(vals, total)
     doc: dict[str, Any] = {
         "key": cell.key, "phase": cell.phase, "method": cell.method, "seed": cell.seed, "hyper": hyper,
         "steps": total, "validate_every": validate_every(p, cell.method), "validations": vals,
-        "best_val": best_up_to(vals, total)["val_mse"], "val_nothing_moves": trainer.nothing_moves(),
-        "train_cpu_s": vals[-1]["cpu_s"], "train_wall_s": vals[-1]["wall_s"],
+        "best_val": math.inf if best is None else best["val_mse"], "val_nothing_moves": trainer.nothing_moves(),
+        "train_cpu_s": vals[-1]["cpu_s"] if vals else 0.0, "train_wall_s": vals[-1]["wall_s"] if vals else 0.0,
+        **({"diverged": state["diverged"]} if state.get("diverged") else {}),
     }
     if cell.phase == "main":
         doc["test"] = {}
         for mark in scaling_marks(cfg, cell):
             steps = round(budget(p, cell.method) * mark)
             pick = best_up_to(vals, steps)
+            if pick is None:  # diverged (or never finite) before this budget: nothing to evaluate
+                log(f"  budget x{mark:g}: no finite validation, not evaluated")
+                continue
             snap = trainer.run_dir / "snapshots" / f"step{pick['step']}.pt"
             log(f"  budget x{mark:g}: step {pick['step']} (validation MSE {pick['val_mse']:.4g})")
             doc["test"][f"{mark:g}"] = {"selected_step": pick["step"], "budget_steps": steps,
@@ -423,48 +447,38 @@ def run_cell(cfg: ExperimentConfig, cell: Cell, data: Path, out: Path, log: Call
 
 
 def _cpu_at(vals: list[dict[str, Any]], steps: int) -> float:
-    """Training CPU seconds when the run reached ``steps`` (the validation entry at that step)."""
-    return next(v["cpu_s"] for v in vals if v["step"] == steps)
+    """Training CPU seconds when the run reached ``steps`` (the last validation entry at or before it)."""
+    return max((v for v in vals if v["step"] <= steps), key=lambda v: v["step"])["cpu_s"]
 
 
 # --------------------------------------------------------------------------------------------------- scheduling
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+_HELD: dict[str, Any] = {}  # key -> the open claim file whose flock this process holds
 
 
 def try_claim(out: Path, key: str) -> bool:
-    """Take cell ``key`` (``claims/KEY.claim`` with O_EXCL); a claim of a process that is gone is taken over."""
+    """Take cell ``key``: an exclusive ``fcntl.flock`` on ``claims/KEY.claim``, held until :func:`release` or the
+    process's end (a killed process's claim ends with it; no pid is trusted)."""
+    import fcntl
+
     d = out / CLAIMS
     d.mkdir(parents=True, exist_ok=True)
-    path = d / f"{key}.claim"
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                pid = int(path.read_text().strip() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid and _alive(pid):
-                return False
-            path.unlink(missing_ok=True)  # stale: its process died
-            continue
-        with os.fdopen(fd, "w") as f:
-            f.write(f"{os.getpid()}\n")
-        return True
-    return False
+    f = open(d / f"{key}.claim", "a")  # noqa: SIM115 - held open while the claim lasts
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        return False
+    _HELD[key] = f
+    return True
 
 
 def release(out: Path, key: str) -> None:
-    (out / CLAIMS / f"{key}.claim").unlink(missing_ok=True)
+    """End this process's claim of ``key`` (the file stays; only its lock matters)."""
+    f = _HELD.pop(key, None)
+    if f is not None:
+        f.close()
 
 
 def pending(cfg: ExperimentConfig, out: Path) -> tuple[list[Cell], bool]:
@@ -529,6 +543,7 @@ def spec_dict(cfg: ExperimentConfig) -> dict[str, Any]:
 
 
 __all__ = [
-    "Cell", "SanityGateFailed", "Trainer", "best_up_to", "budget", "chosen", "main_cells", "pending", "read_cell",
-    "run_cell", "run_protocol", "sanity_gate", "scaling_marks", "train_with_validation", "tuning_cells",
+    "Cell", "DivergedError", "SanityGateFailed", "Trainer", "best_up_to", "budget", "chosen", "main_cells",
+    "pending", "read_cell", "run_cell", "run_protocol", "sanity_gate", "scaling_marks", "train_with_validation",
+    "tuning_cells",
 ]

@@ -80,13 +80,13 @@ def check_compatible(
     """Raise ``ValueError`` naming the first differing config field, data split or seed.
 
     The run's length (:data:`RUN_LENGTH`: ``train.epochs``, ``train.max_wall_s``, ``train.max_steps``) may
-    change, so a finished run can be extended; no draw depends on it (they are keyed by seed, epoch, task and
-    step). A field the checkpoint lacks (added to the config later) compares as its default, the behaviour
-    the run had."""
+    change, so a finished run can be extended (no draw depends on it: they are keyed by seed, epoch, task and
+    step), and so may the ``eval`` section, which does not touch training. A field the checkpoint lacks (added
+    to the config later) compares as its default, the behaviour the run had."""
     defaults = _flatten(RunConfig().to_dict())
     a, b = _flatten(ck["config"]), _flatten(config)
     for k in sorted(set(a) | set(b)):
-        if k in RUN_LENGTH:
+        if k in RUN_LENGTH or k.startswith("eval."):  # test-time settings do not touch the training
             continue
         if k not in a and k in defaults:
             a[k] = defaults[k]
