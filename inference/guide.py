@@ -57,6 +57,7 @@ from torch import Tensor
 from .gmm import GMM, GMMTable, log_prob, mixture_moments, sample
 from .rng import task_normal
 from .semtrux import IterationInfo, SampleBuffer, SampleHistory, SemtruxConfig, SemtruxState, run_semtrux
+from .semtrux.stopping import StoppingRule
 from .target import (
     CallableTarget,
     PyroModelTarget,
@@ -78,6 +79,11 @@ class UpdateResult:
 
     infos: list[IterationInfo]
     num_evals: int
+
+    @property
+    def num_iters(self) -> int:
+        """Iterations run (fewer than asked when a stopping rule ended the call)."""
+        return len(self.infos)
 
     @property
     def accept_rate(self) -> float:
@@ -309,9 +315,11 @@ class GMMGuide(PyroModule):
         num_iters: int = 1,
         task_ids: Tensor | None = None,
         target: TargetDensity | Callable[[Tensor], Tensor] | None = None,
+        stopping: StoppingRule | None = None,
         **kwargs: Any,
     ) -> UpdateResult:
-        """Run ``num_iters`` SEMTRUX iterations on the rows ``task_ids`` and write them back.
+        """Run ``num_iters`` SEMTRUX iterations (at most, with a stopping rule) on the rows ``task_ids`` and
+        write them back.
 
         Args:
             *args, **kwargs: the model's arguments for this batch (ignored when ``target`` is given).
@@ -319,6 +327,8 @@ class GMMGuide(PyroModule):
             task_ids: ``LongTensor [B]`` rows of the table, in the order of the model's task plate (default:
                 the model's plate subsample when the model is given, all rows with ``target``).
             target: instead of the model, a :class:`TargetDensity` or ``fn(z [S, B, d]) -> log p̃ [S, B]``.
+            stopping: a :class:`~inference.semtrux.stopping.StoppingRule` ending the call early (default:
+                ``config.stop_rule``; "none" runs all ``num_iters``); ``len(result.infos)`` iterations ran.
 
         With ``reuse_iterations > 0`` the samples of the last iterations are kept per task row in the
         guide's state (and ``state_dict``), so ``update(num_iters=1)`` in a loop equals one
@@ -350,7 +360,8 @@ class GMMGuide(PyroModule):
         if reuse > 0:
             history = SampleHistory(*(getattr(self, "history_" + n)[ids].clone() for n in SampleHistory.FIELDS))
         buffer = SampleBuffer(reuse, history)
-        gmm, state, infos = run_semtrux(gmm, state, target, self.config, num_iters, int(self.seed), ids, buffer)
+        gmm, state, infos = run_semtrux(gmm, state, target, self.config, num_iters, int(self.seed), ids, buffer,
+                                        stopping)
         if reuse > 0 and buffer.history is not None:
             for n in SampleHistory.FIELDS:
                 getattr(self, "history_" + n)[ids] = getattr(buffer.history, n)

@@ -10,7 +10,7 @@ __all__ = ["VARIANTS", "SemtruxConfig"]
 
 @dataclass(frozen=True)
 class SemtruxConfig:
-    """Settings of one SEMTRUX iteration (Arenz et al. 2023; LTS-GNS reference values).
+    r"""Settings of one SEMTRUX iteration (Arenz et al. 2023; LTS-GNS reference values).
 
     Attributes:
         num_components: K, components per task (paper: 3).
@@ -32,13 +32,34 @@ class SemtruxConfig:
         newton_steps: safeguarded Newton iterations on log η.
         bisection_steps: iterations of the bisection on log η (also the fallback of "newton").
         max_log_eta: upper end of the bracket, log η_max (η ≥ 1 always: η = 1 is the full natural step).
-        nonfinite: what to do with samples at which the target (or its gradient) is not finite, e.g. a
-            forbidden region ``pyro.factor("c", torch.where(ok, 0., -inf))``: "warn" (default) drops them
-            from the estimates and warns once per ``update`` call with the counts (also in every
-            :class:`IterationInfo`); "raise" raises :class:`NonFiniteTargetError`; "penalize" keeps them
-            with log p̃ lowered by ``nonfinite_penalty`` (see ``stein_estimate``), so the mixture moves out
-            of the forbidden region.
-        nonfinite_penalty: the penalty P (nats) of "penalize".
+        nonfinite: what to do with samples at which the target (or its gradient) is not finite. A ``-inf``
+            value is a hard constraint of the model, a forbidden region such as
+            ``pyro.factor("c", torch.where(ok, 0., -inf))``. "penalize" (default) keeps such samples with
+            log p̃ lowered by ``nonfinite_penalty`` (see ``stein_estimate``), so the mixture moves out of the
+            forbidden region (on a half-space constraint about 0.3 % of its mass stays there, see the tests);
+            samples with a NaN or ``+inf`` value, or a non-finite gradient at a finite value, are not a
+            constraint but a fault of the target: they are penalised alike and one ``RuntimeWarning`` per
+            ``update`` call counts them. "warn" drops every non-finite sample from the estimates and warns
+            once per call with the counts: the mixture then ignores a forbidden region (it fits the
+            unconstrained density, leaving e.g. half its mass in a forbidden half-space). "raise" raises
+            :class:`NonFiniteTargetError` at the first non-finite sample. The counts per task are in every
+            :class:`IterationInfo` whatever the mode.
+        nonfinite_penalty: the penalty P (nats) of "penalize": the mixture fits
+            :math:`\tilde p(z)\,e^{-P[z \text{ forbidden}]}`, whose exact normalised form leaves a mass
+            :math:`e^{-P}/(1+e^{-P})` in a forbidden half (2e-22 at P = 50); a Gaussian mixture's best fit
+            leaves more (on a half-normal, K = 2: 0.29 % at P = 20, 0.10 % at P = 50, 0.04 % at P = 100) and
+            the Monte-Carlo estimates add to it. A larger P also makes the estimates noisier.
+        penalty_memory: m, past iterations (within one ``update`` call) whose forbidden samples the
+            penalty of "penalize" keeps importance-weighted (:mod:`.penalty`): without it the mixture settles
+            where a forbidden sample turns up about once per iteration.
+        stop_rule: when a run of ``num_iters`` iterations may stop early (:mod:`.stopping`): "none" (run
+            them all), "elbo" (the ELBO estimate gained at most ``stop_tol + stop_rel_tol·|ELBO|`` over the
+            last half of a ``stop_window``) or "mixture" (the component steps' weighted KL averaged over a
+            ``stop_window`` is at most ``stop_tol``); a batch stops when all its tasks meet the rule.
+        stop_window: iterations the rule looks back over.
+        stop_tol: the rule's tolerance (None: 0.05 nats for "elbo", 1e-3 for "mixture").
+        stop_rel_tol: "elbo" only: the tolerance relative to |ELBO|.
+        stop_min_iters: no stop before this many iterations of the run.
         algebra_threads: torch intra-op threads for the GMM algebra of an iteration (not for the target
             evaluation); the many tiny batched 8×8 operations run fastest, and immune to CPU
             oversubscription, on one thread. ``None`` leaves torch's setting alone.
@@ -61,8 +82,14 @@ class SemtruxConfig:
     newton_steps: int = 12
     bisection_steps: int = 30
     max_log_eta: float = 35.0
-    nonfinite: Literal["raise", "warn", "penalize"] = "warn"
-    nonfinite_penalty: float = 20.0
+    nonfinite: Literal["raise", "warn", "penalize"] = "penalize"
+    nonfinite_penalty: float = 50.0
+    penalty_memory: int = 8
+    stop_rule: Literal["none", "elbo", "mixture"] = "none"
+    stop_window: int = 20
+    stop_tol: float | None = None
+    stop_rel_tol: float = 0.0
+    stop_min_iters: int = 0
     algebra_threads: int | None = 1
 
     def __post_init__(self) -> None:
@@ -81,6 +108,12 @@ class SemtruxConfig:
             "max_log_eta > 0": self.max_log_eta > 0,
             "nonfinite in {'raise', 'warn', 'penalize'}": self.nonfinite in ("raise", "warn", "penalize"),
             "nonfinite_penalty > 0": self.nonfinite_penalty > 0,
+            "penalty_memory >= 0": self.penalty_memory >= 0,
+            "stop_rule in {'none', 'elbo', 'mixture'}": self.stop_rule in ("none", "elbo", "mixture"),
+            "stop_window >= 2": self.stop_window >= 2,
+            "stop_tol >= 0 (or None)": self.stop_tol is None or self.stop_tol >= 0,
+            "stop_rel_tol >= 0": self.stop_rel_tol >= 0,
+            "stop_min_iters >= 0": self.stop_min_iters >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from ..gmm import GMM
+from .penalty import PenaltySamples
 from .sample_selection import SampleSet
 
 __all__ = ["NGEstimate", "stein_estimate"]
@@ -69,7 +70,9 @@ def _weighted_outer(w: Tensor, a: Tensor, b: Tensor) -> Tensor:
     return wa.transpose(-1, -2) @ b
 
 
-def stein_estimate(gmm: GMM, samples: SampleSet, penalty: float | None = None) -> NGEstimate:
+def stein_estimate(
+    gmm: GMM, samples: SampleSet, penalty: float | None = None, penalty_samples: PenaltySamples | None = None
+) -> NGEstimate:
     r"""Stein estimates of the natural gradient for every (task, component), no loop over tasks.
 
     ``penalty=None`` drops samples whose target value or gradient is not finite. With a ``penalty``
@@ -79,7 +82,9 @@ def stein_estimate(gmm: GMM, samples: SampleSet, penalty: float | None = None) -
     which has no gradient, by the zero-order Stein identities
     :math:`\mathbb E[\nabla c] = \mathbb E[\Lambda(z-\mu)\,(c-\bar c)]` and
     :math:`\mathbb E[\nabla^2 c] = \mathbb E[\Lambda(z-\mu)(z-\mu)^\top\Lambda\,(c-\bar c)]`,
-    so the components move out of a forbidden region instead of ignoring it.
+    so the components move out of a forbidden region instead of ignoring it. The penalty terms are
+    estimated over ``penalty_samples`` (:class:`~.penalty.PenaltySamples`, e.g. the fresh samples and those
+    of past iterations, see :mod:`.penalty`) when given, else over ``samples``.
     """
     log_q, grad_q, comp, lam_diff = _component_terms(gmm, samples.z)  # [B,S], [B,S,d], [B,K,S], [B,K,S,d]
     log_p = samples.log_p.T
@@ -107,12 +112,17 @@ def stein_estimate(gmm: GMM, samples: SampleSet, penalty: float | None = None) -
     delta = torch.where(finite, delta, torch.zeros_like(delta))
     reward = (w_value @ delta.unsqueeze(-1)).squeeze(-1)
     if penalty is not None:
-        w_all = weights(valid)
-        c = torch.where(valid & ~torch.isfinite(log_p), -float(penalty), 0.0).to(delta.dtype)  # [B, S]
+        if penalty_samples is None:
+            w_all, lam_c, bad = weights(valid), lam_diff, valid & ~torch.isfinite(log_p)
+        else:
+            _, _, comp_c, lam_c = _component_terms(gmm, penalty_samples.z)
+            w_all = torch.softmax(comp_c - penalty_samples.log_bg.T.unsqueeze(1), dim=-1)
+            bad = penalty_samples.forbidden.T
+        c = torch.where(bad, -float(penalty), 0.0).to(delta.dtype)  # [B, S']
         c_bar = (w_all @ c.unsqueeze(-1)).squeeze(-1)  # [B, K]
-        wc = w_all * (c.unsqueeze(1) - c_bar.unsqueeze(-1))  # [B, K, S]
-        g = g + (wc.unsqueeze(-2) @ lam_diff).squeeze(-2)
-        H = H + _weighted_outer(wc, lam_diff, lam_diff)
+        wc = w_all * (c.unsqueeze(1) - c_bar.unsqueeze(-1))  # [B, K, S']
+        g = g + (wc.unsqueeze(-2) @ lam_c).squeeze(-2)
+        H = H + _weighted_outer(wc, lam_c, lam_c)
         # a task without a single feasible sample has only the penalty to go on
         reward = torch.where(torch.isfinite(reward), reward, torch.zeros_like(reward)) + c_bar
         g = torch.where(torch.isfinite(g), g, torch.zeros_like(g))
