@@ -371,6 +371,40 @@ class GMMGuide(PyroModule):
         self.step[ids] = state.step
         return UpdateResult(infos, target.num_evals - evals0)
 
+    def update_from_starts(
+        self,
+        candidates: list[GMM],
+        target: TargetDensity | Callable[[Tensor], Tensor],
+        task_ids: Tensor,
+        num_iters: int,
+        probe_iters: int = 10,
+        stopping: StoppingRule | None = None,
+    ) -> tuple[UpdateResult, Tensor]:
+        """Fresh SEMTRUX runs of the rows ``task_ids`` from the best of several starts, written back.
+
+        ``candidates``: mixtures ``[B, K, d]`` to start from, the fall-back first (e.g. ``self.gmm(ids)``
+        after :meth:`reset_from_prior`, then a library start, :mod:`inference.warm_start`); each task runs
+        them side by side for ``probe_iters`` iterations and continues the one with the highest ELBO
+        estimate (:func:`~inference.warm_start.run_from_starts`). The rows' SEMTRUX state starts fresh and
+        their sample-reuse buffer is cleared. Returns the result (diagnostics of the chosen runs) and the
+        choice ``[B]`` (index into ``candidates``).
+        """
+        from .warm_start import run_from_starts  # warm_start builds on this module's SEMTRUX pieces
+
+        self._sync_table()
+        if not isinstance(target, TargetDensity):
+            target = CallableTarget(target)
+        ids = self._ids(task_ids)
+        evals0 = target.num_evals
+        gmm, state, infos, choice = run_from_starts(candidates, target, self.config, num_iters, int(self.seed), ids,
+                                                    probe_iters, stopping=stopping)
+        self.clear_sample_history(ids)
+        self._table.scatter(ids, gmm)
+        self.stepsize[ids] = state.stepsize
+        self.last_reward[ids] = state.last_reward
+        self.step[ids] = state.step
+        return UpdateResult(infos, target.num_evals - evals0), choice
+
     def _pyro_target(self, args: tuple, kwargs: dict, info: SiteInfo) -> PyroModelTarget:
         """The model-path target for these arguments; the previous call's is reused when the arguments are the
         same objects (its argument validation ran once already, see :meth:`PyroModelTarget.log_density`)."""

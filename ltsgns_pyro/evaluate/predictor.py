@@ -6,7 +6,10 @@ protocol, so baselines (MGN, MGN(M), MGN(MP)) plug in by implementing ``__call__
 * :class:`LTSGNSPredictor` — test-time inference (SPEC §6–7): fresh guide rows from the prior, ``iters``
   SEMTRUX iterations with σ on the C context frames through the model's fast target, then the trajectory
   from one z ~ q (the reference protocol), the posterior-predictive mean over S samples, and predictive
-  draws ``ŷ(z) + σ·ε`` for the spread and the calibration.
+  draws ``ŷ(z) + σ·ε`` for the spread and the calibration. Options: ``start="library"`` starts each task
+  from the training posteriors that explain its context best (:func:`training_library`,
+  :mod:`inference.warm_start`), probed against the prior start, which it falls back to per task; a
+  stopping rule (``SemtruxConfig.stop_rule``) makes ``iters`` an upper bound.
 * :class:`NothingMovesPredictor` — the trivial reference: the anchor state held for every step, except the
   prescribed nodes, which follow their recorded path like every method's (on the plate they are the fixed
   bottom row, so this is the plain anchor state; on the tissue the gripped patch moves).
@@ -25,7 +28,9 @@ from typing import Protocol
 
 import torch
 
-from inference import CallableTarget, GMMGuide, SemtruxConfig
+from inference import CallableTarget, GMMGuide, SemtruxConfig, UpdateResult
+from inference.gmm import GMM
+from inference.warm_start import StartLibrary, library_start
 from ltsgns_pyro import likelihood
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.nn import dense, fused
@@ -98,6 +103,14 @@ def fast_target(model: LTSGNS, batch: TaskBatch, sigma: float, encoding: object 
     return CallableTarget(log_p_tilde, sample_chunk=target_sample_chunk(batch))
 
 
+def training_library(guide_state: dict[str, torch.Tensor], max_size: int = 128) -> StartLibrary:
+    """The start library of a trained run: the training guide's mixtures (``checkpoint["guide"]``, the state of
+    the table over the auxiliary training tasks), every task's heaviest component first, at most ``max_size``
+    (:meth:`inference.warm_start.StartLibrary.from_gmm`)."""
+    gmm = GMM(guide_state["log_weights"], guide_state["means"], guide_state["chol"])
+    return StartLibrary.from_gmm(gmm, max_size)
+
+
 class NothingMovesPredictor:
     """The anchor state held at every step ("nothing moves"); prescribed nodes on their recorded path (the
     boundary condition every method gets, module docstring)."""
@@ -126,10 +139,22 @@ class LTSGNSPredictor:
             ProDMP) under ``torch.autocast`` with bfloat16 matrix products (~1.8× faster on a CPU with
             AVX512_BF16; the predictions differ by bf16 rounding, returned in the model's dtype); SEMTRUX inference
             always runs in the model's dtype.
+        start: ``"prior"`` (default: fresh prior mixtures) or ``"library"``: per task the K means of ``library``
+            with the highest log p̃ on the context, with the prior start's covariances, run side by side with the
+            prior start for ``probe_iters`` iterations; the one with the higher ELBO estimate continues
+            (:meth:`inference.GMMGuide.update_from_starts`). Costs the library's points once and the probe's
+            iterations twice.
+        library: the :class:`~inference.warm_start.StartLibrary` of ``start="library"`` (:func:`training_library`).
+        probe_iters: iterations of the probe of ``start="library"``.
+
+    After each batch ``last_result`` holds the :class:`~inference.UpdateResult` (``num_iters``: iterations run,
+    fewer than ``iters`` when a stopping rule ended them) and ``last_choice`` the start of each task (0 prior,
+    1 library; None for the prior start).
     """
 
     name = "ltsgns"
     PREDICTION_DTYPES = ("float32", "bfloat16")
+    STARTS = ("prior", "library")
 
     def __init__(
         self,
@@ -141,9 +166,19 @@ class LTSGNSPredictor:
         calibration_samples: int = 32,
         seed: int = 0,
         prediction_dtype: str = "float32",
+        start: str = "prior",
+        library: StartLibrary | None = None,
+        probe_iters: int = 5,
     ) -> None:
         if prediction_dtype not in self.PREDICTION_DTYPES:
             raise ValueError(f"prediction_dtype: expected one of {self.PREDICTION_DTYPES}, got {prediction_dtype!r}")
+        if start not in self.STARTS:
+            raise ValueError(f"start: expected one of {self.STARTS}, got {start!r}")
+        if start == "library" and (library is None or library.size < config.num_components):
+            raise ValueError(f"start='library' needs a library of at least K={config.num_components} Gaussians")
+        self.start, self.library, self.probe_iters = start, library, probe_iters
+        self.last_result: UpdateResult | None = None
+        self.last_choice: torch.Tensor | None = None
         self.model = model
         self.guide = GMMGuide(model, num_tasks=num_tasks, config=config, seed=seed)
         self.iters, self.sigma, self.calibration_samples, self.seed = iters, sigma, calibration_samples, seed
@@ -154,12 +189,22 @@ class LTSGNSPredictor:
         likelihood.warm_up(p.dtype, model.spec.dim)
 
     def infer(self, batch: TaskBatch) -> float:
-        """Fresh rows from the prior and ``iters`` SEMTRUX iterations; returns the wall time."""
+        """Fresh rows from the prior (or the library start, class docstring) and at most ``iters`` SEMTRUX
+        iterations; returns the wall time."""
         t0 = time.perf_counter()
         ids = batch.task_ids.cpu()
         self.guide.reset_from_prior(ids)
+        self.last_result, self.last_choice = None, None
         if self.iters and batch.context_size:
-            self.guide.update(num_iters=self.iters, task_ids=ids, target=fast_target(self.model, batch, self.sigma))
+            target = fast_target(self.model, batch, self.sigma)
+            if self.start == "library":
+                assert self.library is not None
+                prior = self.guide.gmm(ids)
+                warm = library_start(self.library, target, len(ids), prior.num_components, scale_tril=prior.chol)
+                self.last_result, self.last_choice = self.guide.update_from_starts(
+                    [prior, warm], target, ids, self.iters, self.probe_iters)
+            else:
+                self.last_result = self.guide.update(num_iters=self.iters, task_ids=ids, target=target)
         return time.perf_counter() - t0
 
     def _z(self, n: int, batch: TaskBatch, stream: int) -> torch.Tensor:
