@@ -333,7 +333,9 @@ class GMMGuide(PyroModule):
         With ``reuse_iterations > 0`` the samples of the last iterations are kept per task row in the
         guide's state (and ``state_dict``), so ``update(num_iters=1)`` in a loop equals one
         ``update(num_iters=n)`` call; call :meth:`clear_sample_history` when the target changed.
-        Non-finite target values follow ``config.nonfinite`` (counts per task in ``UpdateResult.infos``).
+        Non-finite target values follow ``config.nonfinite`` (counts per task in ``UpdateResult.infos``); the
+        memory of forbidden samples of ``"penalize"`` (``config.penalty_memory``) lives within one call, so on a
+        target with forbidden regions a loop of short calls differs from one long call.
         """
         self._sync_table()
         if target is None:

@@ -221,7 +221,7 @@ def run_semtrux(
         msg = nonfinite_summary(infos, task_ids, faults_only=True)
         if msg is not None:
             warnings.warn(f"SEMTRUX: not counting -inf values (forbidden regions), {msg}; NaN, +inf and "
-                          "non-finite gradients are a fault of the target, not a constraint: they were penalised "
-                          "like a forbidden region (nonfinite='penalize'; 'raise' stops at the first)",
-                          RuntimeWarning, stacklevel=3)
+                          "non-finite gradients are a fault of the target, not a constraint: NaN and +inf values "
+                          "were penalised like a forbidden region, finite values with a non-finite gradient "
+                          "dropped (nonfinite='penalize'; 'raise' stops at the first)", RuntimeWarning, stacklevel=3)
     return gmm, state, infos

@@ -38,8 +38,9 @@ class SemtruxConfig:
             log p̃ lowered by ``nonfinite_penalty`` (see ``stein_estimate``), so the mixture moves out of the
             forbidden region (on a half-space constraint about 0.3 % of its mass stays there, see the tests);
             samples with a NaN or ``+inf`` value, or a non-finite gradient at a finite value, are not a
-            constraint but a fault of the target: they are penalised alike and one ``RuntimeWarning`` per
-            ``update`` call counts them. "warn" drops every non-finite sample from the estimates and warns
+            constraint but a fault of the target: one ``RuntimeWarning`` per ``update`` call counts them
+            (NaN and ``+inf`` values are penalised like a forbidden region, a sample with a finite value but
+            a non-finite gradient is dropped). "warn" drops every non-finite sample from the estimates and warns
             once per call with the counts: the mixture then ignores a forbidden region (it fits the
             unconstrained density, leaving e.g. half its mass in a forbidden half-space). "raise" raises
             :class:`NonFiniteTargetError` at the first non-finite sample. The counts per task are in every

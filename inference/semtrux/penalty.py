@@ -1,4 +1,4 @@
-r"""The memory of the forbidden-region penalty of ``nonfinite="penalize"`` (SPEC §6).
+r"""The memory of the forbidden-region penalty of ``nonfinite="penalize"``.
 
 A forbidden region (``log p̃ = -inf``) enters SEMTRUX only through the zero-order Stein terms of the
 penalty :math:`c(z) = -P\,[z\ \text{forbidden}]` (:func:`~.ng_estimation.stein_estimate`). Near the
@@ -6,7 +6,8 @@ optimum a component leaves a small mass :math:`p` in the region, so among the :m
 an iteration a forbidden one is rare (:math:`np \lesssim 1`): the push out of the region comes in rare,
 large, trust-region-clipped steps, while the smooth part of :math:`\log\tilde p` pulls back every
 iteration. From fresh samples alone the mixture therefore settles where :math:`p \approx 1/n`, well above
-the best mixture's leak (on a half-normal, K = 2, N_c = 40: about 0.9 % against 0.29 %).
+the best mixture's leak (on a half-normal, K = 2, N_c = 40, P = 20: about 0.9 % against 0.29 %; with
+a memory of 8 iterations 0.47 %).
 
 This module keeps the last ``m`` generations of samples of the run with whether each was forbidden and
 the Gaussians that drew them, so that the penalty terms are importance-weighted over :math:`(1+m)\,n`

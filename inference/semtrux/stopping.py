@@ -1,4 +1,4 @@
-r"""When to stop a SEMTRUX run: a fixed count or the progress of the ELBO or of the mixture (SPEC §6).
+r"""When to stop a SEMTRUX run: a fixed count or the progress of the ELBO or of the mixture.
 
 A rule sees the diagnostics of the iterations run so far (:class:`~.algorithm.IterationInfo`, one per
 iteration, oldest first) and says whether to stop; ``num_iters`` stays the upper bound. Rules are pure
