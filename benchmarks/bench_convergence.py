@@ -5,7 +5,9 @@
   seconds per trajectory, and the deepest edge (segment) penetration into the disk over all runs.
 * **Tissue**: seeds × ν at the default sub-steps, 2× and 4× (reference: 4×), same measures.
 * **Cantilever**: tip deflection / beam theory for the old linear slab (P1, 2 node layers) and the P2
-  tissue discretisation (1 and 2 elements through the thickness, and 4× refined along the length).
+  tissue discretisation (1 and 2 elements through the thickness, and 4× refined along the length) on a thin
+  5 mm strip (where locking is strongest), and the P2 discretisation at the flap's thickness
+  (``tissue.THICKNESS``: the ``tissue_bending_ratio`` figures).
 
 The accuracy-against-time curve is saved as ``--out/convergence.png`` (and ``.csv``). Timing is printed,
 never asserted; the machine may be loaded. ``--quick`` (~1–2 min on a loaded 2-core machine): 2 plate
@@ -29,6 +31,7 @@ from ltsgns_pyro.data.generate import trajectory_seed
 from ltsgns_pyro.scenes import generate_plate, generate_tissue
 from ltsgns_pyro.scenes.cantilever import cantilever_ratio
 from ltsgns_pyro.scenes.refinement import edge_penetration, relative_rms, timed
+from ltsgns_pyro.scenes.tissue import THICKNESS
 
 NUS = (-0.9, 0.0, 0.49)
 
@@ -118,14 +121,15 @@ def main(argv: list[str] | None = None) -> None:
 
     print("cantilever tip deflection / beam theory (1 = exact; < 1 = locking)")
     meshes = [("P1 slab, 2 node layers", {"element": "p1"}), ("P2, 1 element thick", {"cells_thick": 1}),
-              ("P2, 2 elements thick (tissue)", {}), ("P2, 2 thick, 4x along", {"refine": 4})]
+              ("P2, 2 elements thick", {}), ("P2, 2 thick, 4x along", {"refine": 4}),
+              (f"P2, 2 thick, {THICKNESS * 1e3:g} mm (tissue)", {"thickness": THICKNESS})]
     print(f"{'mesh':<32}" + "".join(f"{'nu=' + str(nu):>10}" for nu in (0.0, 0.3, 0.49)))
     ratios = {}
     for name, kw in meshes:
         r = [cantilever_ratio(nu, **kw) for nu in (0.0, 0.3, 0.49)]
         ratios[name] = r
         print(f"{name:<32}" + "".join(f"{v:>10.3f}" for v in r))
-    tissue_r = ratios["P2, 2 elements thick (tissue)"]
+    tissue_r = ratios[meshes[-1][0]]
 
     with open(out / "convergence.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["task", "level", "substeps", "err_mean", "err_max", "s_per_traj"])

@@ -32,7 +32,7 @@ import numpy as np
 from ltsgns_pyro.families import family
 from ltsgns_pyro.scenes import Simulator, build_plate_scene
 from ltsgns_pyro.scenes.plate import PLATE_STEPS
-from ltsgns_pyro.scenes.tissue import SETTLE_ITERATIONS, TISSUE_STEPS, build_tissue_scene
+from ltsgns_pyro.scenes.tissue import SETTLE_MAX_ITERATIONS, SETTLE_TOL, TISSUE_STEPS, build_tissue_scene
 from ltsgns_pyro.scenes.tissue import _settled as tissue_settled
 
 TISSUE_SEEDS_QUICK = (1, 2, 4)  # ν = 0, −0.9, 0.49
@@ -84,7 +84,7 @@ def time_tissue_solver(seed: int) -> dict[str, tuple[float, float, int, int, np.
             sim.galerkin_basis = 0
         if label == "SuperLU precond.":
             sim.solver.cholmod, sim.solver.factor_cost = False, 25
-        sim.settle(SETTLE_ITERATIONS)
+        sim.settle(SETTLE_MAX_ITERATIONS, tol=SETTLE_TOL)
         pos = sim.run(TISSUE_STEPS).positions
         out[label] = (time.perf_counter() - t0, time.process_time() - c0, sim.solver.cg_iterations,
                       sim.solver.factorizations, pos)

@@ -14,7 +14,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from ltsgns_pyro.scenes import generate_plate, generate_tissue, plate_prescribed_for_seed, tissue_prescribed_for_seed
-from ltsgns_pyro.scenes.plate import NU_RANGE
+from ltsgns_pyro.scenes.plate import NU_DISCRETE, NU_RANGE
 from ltsgns_pyro.scenes.trajectory import Trajectory
 
 
@@ -58,6 +58,12 @@ class TaskFamily:
         model_preset: overrides of ``ltsgns_pyro.model.ModelConfig`` fields for this family.
         prescribed_for_seed: ``seed -> [N] bool`` prescribed-node mask of the scene of ``seed`` (the reader
             derives the mask of data files written before it was stored), or None.
+        generator_version: the version of the family's generated data, stored in its files; a change of the
+            family's scene or solver that changes its trajectories changes it, and files of another version are
+            refused with a message to regenerate (``data.hdf5``).
+        accepted_versions: older generator versions whose (schema 2) files are still read, or None for any
+            (the plate: its scenes have not changed since its files store their prescribed-node mask).
+        nu_discrete: the discrete materials ν of ``nu="discrete"`` (the material-blind reference averages them).
     """
 
     name: str
@@ -74,6 +80,9 @@ class TaskFamily:
     nu_range: tuple[float, float] = NU_RANGE
     model_preset: Mapping[str, Any] = field(default_factory=dict)
     prescribed_for_seed: Callable[[int], Any] | None = None
+    generator_version: str = "1"
+    accepted_versions: tuple[str, ...] | None = ()
+    nu_discrete: tuple[float, ...] = NU_DISCRETE
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -104,6 +113,10 @@ FAMILIES: dict[str, TaskFamily] = {
             collider_occludes=True,
             surface="outline",
             prescribed_for_seed=plate_prescribed_for_seed,
+            # 2: seeds from inference.rng.derive_seed; 3: converged contact; 4-6: tissue solver changes (one
+            # version for both families then; the plate's scene is that of version 3)
+            generator_version="6",
+            accepted_versions=None,
         ),
         TaskFamily(
             name="tissue",
@@ -118,6 +131,9 @@ FAMILIES: dict[str, TaskFamily] = {
             surface="all",
             model_preset={"decoder_hidden": 256},  # paper App. table / SPEC §4: decoder width 256 for tissue
             prescribed_for_seed=tissue_prescribed_for_seed,
+            # 3: P2 tissue; 4-6: faster solvers, positions within the CG tolerance; 7: the well-posed flap
+            # (10 mm thick, twice the paper's E, a 1 mm designed bow, settle to a tolerance; scenes/tissue.py)
+            generator_version="7",
         ),
     )
 }

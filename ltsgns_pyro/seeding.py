@@ -4,7 +4,7 @@ Every seeded draw in ``ltsgns_pyro`` takes its seed from :func:`stream_seed` ``(
 i.e. :func:`inference.rng.derive_seed` (SplitMix64 key derivation) with one of the named :class:`Stream`
 constants as the second key, so two kinds of draw never share a stream by accident. A new kind of draw gets a
 new member here (``@unique`` refuses a reused value). The values are part of the data format: changing one
-changes every generated trajectory or task draw of that kind (``data.hdf5.GENERATOR_VERSION``).
+changes every generated trajectory or task draw of that kind (``TaskFamily.generator_version`` in ``families.py``).
 
 ``inference`` (which never imports ``ltsgns_pyro``) keys its per-task counter streams differently,
 ``derive_seed(seed, task_id, step · 0x1000 + stream)`` in :func:`inference.rng.task_normal`; those stream ids

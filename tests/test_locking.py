@@ -11,6 +11,7 @@ from ltsgns_pyro.scenes.elements import element_model
 from ltsgns_pyro.scenes.mesh import tet_slab_p2
 from ltsgns_pyro.scenes.quadratic import EDGES, CorotationalP2
 from ltsgns_pyro.scenes.system import Pattern
+from ltsgns_pyro.scenes.tissue import THICKNESS
 
 
 def distorted_cube(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -93,8 +94,10 @@ def test_pure_pressure_patch_test(nu):
 
 @pytest.mark.parametrize("nu", (0.0, 0.49))
 def test_cantilever_not_locked(nu):
-    """The tissue's discretisation bends within 10 % of beam theory (the old linear slab: 0.23 / 0.03)."""
+    """The tissue's discretisation bends within 10 % of beam theory on a thin 5 mm strip and at the flap's
+    thickness (the old linear slab: 0.23 / 0.03 on the thin strip)."""
     assert cantilever_ratio(nu) == pytest.approx(1.0, rel=0.10)
+    assert cantilever_ratio(nu, thickness=THICKNESS) == pytest.approx(1.0, rel=0.10)
     assert cantilever_ratio(nu, element="p1") < 0.3  # the locking this replaces
 
 

@@ -15,7 +15,7 @@ from fakes import fake_plate
 from inference import SemtruxConfig
 from ltsgns_pyro.baselines import BaselinePredictor, MeshStepModel, MGNConfig, TrajectoryTensors, preset, rollout
 from ltsgns_pyro.baselines.train import Topology, TrainResult
-from ltsgns_pyro.data.hdf5 import GENERATOR_VERSION, DatasetError, Normalization, TrajectoryFile, write_trajectories
+from ltsgns_pyro.data.hdf5 import DatasetError, Normalization, TrajectoryFile, write_trajectories
 from ltsgns_pyro.evaluate import (
     BaselineTaskPredictor,
     LTSGNSPredictor,
@@ -24,6 +24,7 @@ from ltsgns_pyro.evaluate import (
     evaluate,
     interval_coverage,
 )
+from ltsgns_pyro.families import family
 from ltsgns_pyro.lazy_tasks import LazyTaskSet
 from ltsgns_pyro.model import LTSGNS, ModelConfig
 from ltsgns_pyro.scenes import (
@@ -82,12 +83,12 @@ def test_mask_round_trips_and_schema_1_files_get_a_derived_mask_or_a_clear_error
         del h["traj_00000/prescribed"]
     np.testing.assert_array_equal(TrajectoryFile(path)[0].prescribed, plate_prescribed(build_plate_scene(4)[0]))
     with h5py.File(path, "a") as h:
-        h.attrs["generator_version"] = GENERATOR_VERSION + "-old"
+        h.attrs["generator_version"] = family("plate").generator_version + "-old"
     with pytest.raises(DatasetError, match=r"v1\.h5.*schema_version 1.*no prescribed-node mask.*regenerate"):
         TrajectoryFile(path)
     with h5py.File(path, "a") as h:
         h.attrs["schema_version"] = 2
-        h.attrs["generator_version"] = GENERATOR_VERSION
+        h.attrs["generator_version"] = family("plate").generator_version
     with pytest.raises(DatasetError, match="lacks dataset 'prescribed'"):
         TrajectoryFile(path)[0]
 

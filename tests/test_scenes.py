@@ -27,9 +27,9 @@ from ltsgns_pyro.scenes.contact import segment_gaps
 from ltsgns_pyro.scenes.elements import element_model
 from ltsgns_pyro.scenes.mesh import boundary_segments, edges_from_cells, grid_triangles, tet_slab_p2
 from ltsgns_pyro.scenes.refinement import edge_penetration
-from ltsgns_pyro.scenes.tissue import MID_LAYER, N_LAYERS, N_SIDE, SETTLE_ITERATIONS
+from ltsgns_pyro.scenes.tissue import IMPERFECTION, MID_LAYER, N_LAYERS, N_SIDE, SETTLE_MAX_ITERATIONS, SETTLE_TOL
 
-TISSUE_HALF = 30  # the default suite simulates 30 of the 100 tissue frames (6 mm gripper travel)
+TISSUE_HALF = 30  # the default suite simulates 30 of the 100 tissue frames (4.5 mm gripper travel)
 PENETRATION_TOL = 1e-4  # stiff penalty (kappa = 1e3): residual penetration ~1e-6 of the 0.01 approach per sub-step
 
 
@@ -43,7 +43,7 @@ def tissue_run():
     """Part of a tissue trajectory through the simulator, keeping the full tet state for Jacobian checks."""
     scene, params = build_tissue_scene(4)
     sim = Simulator(scene)
-    sim.settle(SETTLE_ITERATIONS)
+    sim.settle(SETTLE_MAX_ITERATIONS, tol=SETTLE_TOL)
     return scene, params, sim.run(TISSUE_HALF)
 
 
@@ -139,7 +139,7 @@ def test_tissue_trajectory_valid(tissue_run):
     vel = np.array([params["velocity_x"], params["velocity_y"], 0.0])
     np.testing.assert_allclose(res.positions[:, g], scene.nodes[g] + t[:, None, None] * vel, atol=1e-12)
     moved = np.linalg.norm(res.positions[-1] - res.positions[0], axis=1)
-    assert moved.max() > 0.005  # large deformation (6 mm gripper travel)
+    assert moved.max() > 0.004  # large deformation (4.5 mm gripper travel)
 
 
 def test_tissue_generator_deterministic_and_shaped(tissue_run):
@@ -151,7 +151,10 @@ def test_tissue_generator_deterministic_and_shaped(tissue_run):
     mid = res.positions[:, MID_LAYER * per:(MID_LAYER + 1) * per]  # the recorded mid-surface of a second run
     assert np.array_equal(a.mesh_pos, mid) and np.array_equal(a.collider_pos[:, 0], mid[:, params["gripper_node"]])
     scene, _ = build_tissue_scene(4)
-    np.testing.assert_array_equal(scene.nodes[MID_LAYER * per:(MID_LAYER + 1) * per, 2], 0.0)  # mid-surface
+    rest = scene.nodes[MID_LAYER * per:(MID_LAYER + 1) * per]  # the mid-surface, bowed by the imperfection:
+    rows = np.linspace(0.0, rest[:, 1].max(), (N_SIDE + 1) // 2)  # a sine on the element corners, straight edges
+    bow = np.interp(rest[:, 1], rows, IMPERFECTION * np.sin(np.pi * rows / rows[-1]))
+    np.testing.assert_allclose(rest[:, 2], bow, rtol=0, atol=1e-15)
     assert a.youngs_modulus == tissue_youngs_modulus(a.poisson_ratio)
     def areas(x):
         return 0.5 * np.linalg.norm(np.cross(x[a.faces[:, 1]] - x[a.faces[:, 0]], x[a.faces[:, 2]] - x[a.faces[:, 0]]),
@@ -169,7 +172,7 @@ def test_tissue_settled_state_is_cached_and_bit_identical(monkeypatch):
     seed = 5
     scene, params = build_tissue_scene(seed)
     fresh = Simulator(scene)
-    real(fresh, SETTLE_ITERATIONS)
+    real(fresh, SETTLE_MAX_ITERATIONS, tol=SETTLE_TOL)
     ref = fresh.run(2).positions
     first = generate_tissue(seed, num_steps=2)
     assert len(settles) == 1
@@ -191,8 +194,8 @@ def test_tissue_settled_state_is_cached_and_bit_identical(monkeypatch):
 
 
 def test_tissue_youngs_modulus_interpolation():
-    assert [tissue_youngs_modulus(v) for v in (-0.9, 0.0, 0.49)] == [10e3, 80e3, 30e3]
-    assert tissue_youngs_modulus(-0.45) == pytest.approx(45e3)
+    assert [tissue_youngs_modulus(v) for v in (-0.9, 0.0, 0.49)] == [20e3, 160e3, 60e3]  # twice the paper's
+    assert tissue_youngs_modulus(-0.45) == pytest.approx(90e3)
 
 
 def test_automatic_substeps_limit_collider_travel():

@@ -19,7 +19,7 @@ def test_streams_are_distinct_and_keep_their_values():
     values = [m.value for m in Stream.__members__.values()]  # includes aliases, if a value were reused
     assert len(values) == len(set(values))
     assert len(set(TASK_NORMAL_STREAMS.values())) == len(TASK_NORMAL_STREAMS)
-    # the values are part of the data format (GENERATOR_VERSION): these are the ones the data were made with
+    # the values are part of the data format (each family's generator_version): the data were made with these
     assert {m.name: m.value for m in Stream} == {
         "TRAJECTORY": 1, "TRAIN_EPOCH": 11, "FIXED_CONTEXT": 12, "TEST_CONTEXT": 13, "CLOUD": 14, "PRIOR": 21,
         "THETA": 31, "PREDICT": 32, "BASELINE": 41,

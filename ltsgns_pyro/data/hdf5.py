@@ -20,9 +20,12 @@ Array datasets are chunked along their first axis (frames for positions) in chun
 normalisation to [-1, 1] (an isotropic scale around a per-axis centre, computed on the training split and
 shared by all splits) is stored in the root attributes and applied by the reader (:class:`TrajectoryFile`).
 
-Schema 1 files (no ``prescribed``) are still read: the mask is derived from the stored seed's scene
-(``TaskFamily.prescribed_for_seed``, no simulation) when the file's ``generator_version`` is this code's; a
-schema 1 file of another generator version is refused with a message to regenerate it.
+Each family has its own ``generator_version`` (``TaskFamily.generator_version``), stored in the file; a file of
+a version its family no longer accepts (``TaskFamily.accepted_versions``: the tissue accepts only its current
+one, the plate any) is refused with a message to regenerate it. Schema 1 files (no ``prescribed``) are still
+read: the mask is derived from the stored seed's scene (``TaskFamily.prescribed_for_seed``, no simulation)
+when the file's ``generator_version`` is its family's current one; a schema 1 file of another generator
+version is refused with a message to regenerate it.
 """
 
 from __future__ import annotations
@@ -43,14 +46,9 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 2  # 2: /traj_*/prescribed (prescribed-node mask)
 READABLE_SCHEMAS = (1, 2)
-GENERATOR_VERSION = "6"  # 2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2 tissue;
-# 4: fast tissue solver (matrix-free CG, drift-rule refactorisation, batched polar): same physics, positions
-# differ from version 3 within the solver tolerance (rounding-level bytes change); 5: tissue solver with the
-# nested-dissection ordering and the Galerkin initial guess: positions within ~2e-8 of version 4's (relative to
-# the largest displacement); 6: tissue preconditioner CHOLMOD's float64 Cholesky factor (scenes/cholesky.py)
-# instead of SuperLU's float32 LU, refactorised by the drift rule at FACTOR_COST 10 (was 25): CG stops at the same
-# residual test, positions within 3.8e-7 of version 5's (relative to the largest displacement; seeds 1-4 within
-# 7.7e-9, seed 5, a buckling ν = 0.49 edge-column case, 3.8e-7)
+# The generator version is per family (``TaskFamily.generator_version``, ``families.py``): until version 6 one
+# version covered both families (2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2
+# tissue; 4-6: tissue solver speed-ups with positions within the CG tolerance); tissue 7 is the well-posed flap.
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
@@ -141,7 +139,7 @@ def write_trajectories(
             f.attrs.update(
                 format=FORMAT,
                 schema_version=SCHEMA_VERSION,
-                generator_version=GENERATOR_VERSION,
+                generator_version=fam.generator_version,
                 task=task,
                 split=split,
                 base_seed=int(base_seed),
@@ -254,15 +252,22 @@ class TrajectoryFile:
                 " regenerate the data with `ltsgns generate`"
             )
         self.schema_version = int(version)
-        if version == 1 and str(attrs.get("generator_version")) != GENERATOR_VERSION:
-            raise DatasetError(
-                f"{self.path}: schema_version 1 file of generator_version {attrs.get('generator_version')} stores "
-                f"no prescribed-node mask and its scenes cannot be rebuilt by this code (generator_version "
-                f"{GENERATOR_VERSION}); regenerate the data with `ltsgns generate`"
-            )
         self.task = str(attrs["task"])
         if self.task not in FAMILIES:
             raise DatasetError(f"{self.path}: unknown task {self.task!r}")
+        fam, stored = family(self.task), str(attrs.get("generator_version"))
+        if version == 1 and stored != fam.generator_version:
+            raise DatasetError(
+                f"{self.path}: schema_version 1 file of generator_version {stored} stores "
+                f"no prescribed-node mask and its scenes cannot be rebuilt by this code ({self.task} "
+                f"generator_version {fam.generator_version}); regenerate the data with `ltsgns generate`"
+            )
+        if fam.accepted_versions is not None and stored not in (fam.generator_version, *fam.accepted_versions):
+            raise DatasetError(
+                f"{self.path}: {self.task} data of generator_version {stored}, but this code generates "
+                f"{self.task} generator_version {fam.generator_version} (another scene); regenerate the data "
+                f"with `ltsgns generate {self.task}`"
+            )
         self.split = str(attrs.get("split", ""))
         self.attrs = attrs
         if len(names) != int(attrs.get("num_trajectories", -1)):

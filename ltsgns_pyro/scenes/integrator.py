@@ -252,15 +252,26 @@ class Simulator:
             )
         return float(J[e])
 
-    def settle(self, iterations: int = 8, h: float = 1e3) -> None:
+    def settle(self, iterations: int = 8, h: float = 1e3, tol: float | None = None) -> int:
         """Quasi-static pre-load (e.g. gravity sag) by huge implicit steps with the velocity reset.
 
-        With ``h`` large, (I1) becomes a Newton step of ``K Δx = f`` on the free DOFs. Time is not advanced.
+        With ``h`` large, (I1) becomes a Newton step of ``K Δx = f`` on the free DOFs (with the corotated
+        stiffness, not the exact tangent: the increments shrink linearly, not quadratically). Time is not
+        advanced. ``tol``: stop once an iteration moves no node coordinate by more than ``tol`` and raise
+        :class:`SimulationError` if ``iterations`` do not get there; ``None``: exactly ``iterations`` steps.
+        Returns the iterations done.
         """
-        for _ in range(iterations):
+        for k in range(1, iterations + 1):
+            before = self.x.copy() if tol is not None else None
             self.step(h, self.t, frame=0)
             self.v[:] = 0.0
             self._history = []  # Newton increments, not a smooth sequence: no extrapolated guess
+            if before is not None and np.abs(self.x - before).max() <= tol:
+                return k
+        if tol is not None:
+            raise SimulationError(f"{self.scene.where()}: the quasi-static settle did not converge to {tol:g} "
+                                  f"in {iterations} iterations")
+        return iterations
 
     def run(self, num_steps: int) -> SimulationResult:
         """Record ``num_steps`` frames after the current state."""

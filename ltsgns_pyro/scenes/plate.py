@@ -51,8 +51,13 @@ def draw_poisson(u: float, nu: str | float) -> float:
     return float(nu)
 
 
-def build_plate_scene(seed: int, nu: str | float = "discrete", substeps: int | None = None) -> tuple[Scene, dict]:
-    """The plate :class:`Scene` for ``seed`` and its scalar parameters (SPEC §1, Deformable Plate)."""
+def build_plate_scene(seed: int, nu: str | float = "discrete", substeps: int | None = None, *,
+                      rest_perturbation: float = 0.0) -> tuple[Scene, dict]:
+    """The plate :class:`Scene` for ``seed`` and its scalar parameters (SPEC §1, Deformable Plate).
+
+    ``rest_perturbation``: offsets of the rest nodes, uniform in ``±rest_perturbation × 2`` (the plate's
+    height) per coordinate from a stream derived from ``seed``; 0: none (the data set's scene).
+    """
     rng = np.random.default_rng(seed)
     shape_id = int(rng.integers(9))
     u_nu = float(rng.random())
@@ -64,6 +69,8 @@ def build_plate_scene(seed: int, nu: str | float = "discrete", substeps: int | N
     x0 = offset - 0.5 * width + u_x * width
     y0 = 1.0 + radius + START_GAP
     nodes = trapezoid_plate(width, offset, N_GRID, 2.0)
+    if rest_perturbation:
+        nodes = nodes + rest_perturbation * 2.0 * np.random.default_rng([seed, 1]).uniform(-1, 1, nodes.shape)
     cells = grid_triangles(N_GRID, N_GRID)
     disk_nodes, _ = disk_mesh(radius)
     vy = PLATE_VY / PLATE_DT
@@ -101,15 +108,14 @@ def plate_prescribed_for_seed(seed: int) -> np.ndarray:
 
 
 def generate_plate(seed: int, nu: str | float = "discrete", substeps: int | None = None,
-                  num_steps: int = PLATE_STEPS) -> Trajectory:
+                  num_steps: int = PLATE_STEPS, *, rest_perturbation: float = 0.0) -> Trajectory:
     """Simulate one Deformable Plate trajectory (50 steps after the initial state), deterministic in seed.
 
     ``substeps`` overrides the sub-steps per frame (default: 2, chosen by accuracy, SPEC §1); ``num_steps``
-    shortens the recording (refinement studies).
+    shortens the recording (refinement studies); ``rest_perturbation`` perturbs the rest nodes
+    (:func:`build_plate_scene`, well-posedness studies).
     """
-
-
-    scene, params = build_plate_scene(seed, nu, substeps)
+    scene, params = build_plate_scene(seed, nu, substeps, rest_perturbation=rest_perturbation)
     sim = Simulator(scene)
     res = sim.run(num_steps)
     params["substeps"] = res.substeps
