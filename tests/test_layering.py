@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 _BELOW_MODELS = {
     "model", "lazy_tasks", "loader", "tasks", "nn", "graph", "graph_store", "data", "viz", "families", "scenes",
-    "likelihood", "nearest", "nearest_kernel", "seeding",
+    "likelihood", "nearest", "nearest_kernel", "seeding", "diagnostics",
 }
 # layer -> the ltsgns_pyro layers it may import (besides itself)
 ALLOWED = {
@@ -25,6 +25,7 @@ ALLOWED = {
     "likelihood": {"nearest"},
     "graph": {"families", "scenes"},
     "tasks": {"graph", "data", "families", "scenes", "seeding"},
+    "diagnostics": {"data", "families", "scenes", "nn", "seeding"},
     "graph_store": {"graph", "families", "scenes"},
     "lazy_tasks": {"tasks", "graph", "graph_store", "data", "families", "scenes", "seeding"},
     "loader": {"lazy_tasks", "tasks", "graph", "graph_store", "data", "families", "scenes", "seeding"},
