@@ -20,11 +20,18 @@ simulated at the three discrete materials ν ∈ {−0.9, 0, 0.49} (paired E), a
   thread; settles that miss the cache counted apart) with the estimate for the 840-trajectory data set on 2
   workers (19 × 3 settles). Timing is printed, never asserted; the machine may be shared.
 
+A draw the simulator rejects (an element inverts at any material or variant) is replaced by the next derived
+seed, as in data generation, and counted. ``--shard I/N`` measures only test trajectories ``i ≡ I (mod N)`` and
+writes their records to ``--out/shard_I.json``; ``--merge`` reports from all shard records in ``--out`` (the
+same figures as one process: the pooled floors are sums of per-trajectory pairs).
+
 Writes ``--out/bench_tasks.json``. The last line is exactly ``plate_ambiguity=A tissue_ambiguity=B
 plate_prodmp_floor=C tissue_prodmp_floor=D tissue_frame0_z_frac=E tissue_perturb_max=F`` (E: the largest
 frame-0 deflection over seeds × materials; F: the largest of both tissue sensitivities).
 
-Usage: ``python benchmarks/bench_tasks.py [--quick] [--out runs/bench_tasks]``
+Usage: ``python benchmarks/bench_tasks.py [--quick] [--out runs/bench_tasks]``, or on two cores
+``python benchmarks/bench_tasks.py --shard 0/2 & python benchmarks/bench_tasks.py --shard 1/2; wait;
+python benchmarks/bench_tasks.py --merge``
 """
 
 from __future__ import annotations
