@@ -13,8 +13,8 @@ the claim's reference method does not beat "nothing moves" (its interval of refe
 lie below 1), *not measured* without the runs.
 
 **Reference rows**: nothing moves; the material-blind oracle (per test trajectory the mean of the same scene
-simulated at every material, the best a predictor without ν can do in expectation), when its module is
-available; MGN(M), the material known.
+simulated at every material, the best a predictor without ν can do in expectation, for discrete ν); MGN(M), the
+material known.
 """
 
 from __future__ import annotations
@@ -292,20 +292,19 @@ def figure_budget(cells: list[dict[str, Any]], seed: int, task: str, c: int, out
     return _save(fig, out / "figures" / "rollout_mse_vs_budget.png")
 
 
-def _oracle(cfg: ExperimentConfig, data_dir: Path, trajs: list[int], log: Callable[[str], None]) -> dict | None:
-    """Per test trajectory, the rollout MSE of the material-blind oracle (None when its module is missing)."""
-    try:
-        from ltsgns_pyro.data.diagnostics import material_blind_prediction
-    except ImportError:
-        return None
+def _oracle(cfg: ExperimentConfig, data_dir: Path, trajs: list[int], log: Callable[[str], None]) -> dict[int, float]:
+    """Per test trajectory, the rollout MSE (frames 1..T, normalised coordinates) of the material-blind oracle:
+    the mean of the same scene simulated at every material (:func:`ltsgns_pyro.diagnostics.
+    material_blind_prediction`)."""
     from ltsgns_pyro.data.hdf5 import TrajectoryFile
+    from ltsgns_pyro.diagnostics import material_blind_prediction
 
     f = TrajectoryFile(Path(data_dir) / f"{cfg.task}_{cfg.split}.h5")
     out = {}
     for i in trajs:
         tr = f[i]
-        pred = np.asarray(material_blind_prediction(tr))
-        truth = np.asarray(tr.mesh_pos)
+        pred = np.asarray(material_blind_prediction(tr, f.normalization), dtype=np.float64)
+        truth = np.asarray(tr.mesh_pos, dtype=np.float64)
         out[i] = float(((pred[1:] - truth[1:]) ** 2).mean())
     log(f"material-blind oracle on {len(out)} test trajectories")
     return out
@@ -321,8 +320,7 @@ def write_claims_summary(cfg: ExperimentConfig, out_dir: str | os.PathLike, data
     nm = data.get(("nothing_moves", "mesh", min(cfg.contexts)))
     if nm:
         oracle = _oracle(cfg, Path(data_dir), sorted({t for v in nm.values() for t in v}), log)
-        if oracle is not None:
-            data[("oracle", "mesh", 0)] = {s: {t: oracle[t] for t in v} for s, v in nm.items()}
+        data[("oracle", "mesh", 0)] = {s: {t: oracle[t] for t in v} for s, v in nm.items()}
     p = cfg.protocol
     lines = [f"# Claims protocol: {cfg.task}", "",
              "Test rollout MSE (mesh nodes, normalised coordinates, frames 1..T) — mean over seeds and test "
@@ -350,9 +348,6 @@ def write_claims_summary(cfg: ExperimentConfig, out_dir: str | os.PathLike, data
     for d in sorted((d for d in cells if d["phase"] == "tune"), key=lambda d: (d["method"], d["key"])):
         lines.append(f"| {NAMES.get(d['method'], d['method'])} | {d['hyper']['lr']:g} | "
                      f"{d['hyper'].get('noise', '—')} | {d['steps']} | {d['best_val']:.4g} |")
-    if ("oracle", "mesh", 0) not in data:
-        lines += ["", "The material-blind oracle row is missing: its module (ltsgns_pyro.data.diagnostics) is not "
-                  "available in this checkout."]
     lines += ["", "## Training (main runs; CPU minutes at the 1x budget, wall minutes of the whole run)", "",
               "| run | lr | σ | θ steps | selected step | CPU min | wall min |",
               "|---|---|---|---|---|---|---|"]
