@@ -33,7 +33,8 @@ ALLOWED = {
     "evaluate": {"baselines", *_BELOW_MODELS},
     "train": {"evaluate", "baselines", *_BELOW_MODELS},
     "experiment": {"train", "evaluate", "baselines", *_BELOW_MODELS},
-    "cli": {"experiment", "train", "evaluate", "baselines", *_BELOW_MODELS},
+    "api": {"train", "evaluate", *_BELOW_MODELS},
+    "cli": {"api", "experiment", "train", "evaluate", "baselines", *_BELOW_MODELS},
 }
 
 
