@@ -1,4 +1,4 @@
-"""Refinement study of the ground truth (SPEC §1, issue 7): time steps, contact, bending locking.
+"""Refinement study of the ground truth (docs/spec.md §1): time steps, contact, bending locking.
 
 * **Plate**: seeds × ν ∈ {−0.9, 0, 0.49}, each simulated at the default sub-steps and at 2×, 4×, 16×
   that; every level's RMS position difference to the 16× run (relative to its largest displacement), its

@@ -1,4 +1,4 @@
-"""Benchmark eager vs lazy data loading: peak memory and batches/s (SPEC §2, issue 13).
+"""Benchmark eager vs lazy data loading: peak memory and batches/s (docs/spec.md §2).
 
 Generates two plate training sets by simulation, a base set of ``--base`` trajectories and one
 ``--factor`` (10) times larger, into a git-ignored folder under ``runs/`` that is deleted afterwards. For

@@ -1,4 +1,4 @@
-"""Benchmark: what posterior accuracy costs in time — SEMTRUX vs per-task Pyro SVI guides vs NUTS (SPEC §6).
+"""Benchmark: what posterior accuracy costs in time — SEMTRUX vs per-task Pyro SVI guides vs NUTS (docs/spec.md §6).
 
 Three problems, each with an exact reference posterior, 8-dimensional latent per task:
 

@@ -1,4 +1,4 @@
-"""Benchmark: time of a full-trajectory prediction, LTS-GNS vs an MGN rollout, beside the FEM simulator (issue 11).
+"""Benchmark: time of a full-trajectory prediction, LTS-GNS vs an MGN rollout, beside the FEM simulator.
 
 For each task (plate: 50 steps, tissue: 100 steps), in one run on the same machine and the same batch of
 ``B`` simulated trajectories (normalised coordinates), with the paper's network sizes (untrained weights;

@@ -1,4 +1,4 @@
-"""Benchmark the ground-truth scene generators (SPEC §1, issue 2).
+"""Benchmark the ground-truth scene generators (docs/spec.md §1).
 
 Times one trajectory per seed for each task, a tissue trajectory with the current linear solver (matrix-free
 P2 stiffness products, CHOLMOD's Cholesky factor as preconditioner, refactorisation by the drift rule with the

@@ -1,13 +1,13 @@
-"""Benchmark: where a SEMTRUX iteration spends its time, before and after (SPEC §6).
+"""Benchmark: where a SEMTRUX iteration spends its time, before and after (docs/spec.md §6).
 
 Linear-Gaussian model, d = 8, K = 3, N_c = 40 samples per component, 64 tasks. Four paths, all from the
 *same* state (the guide after a few warm-up iterations), timed alternately so machine load hits them alike:
 
 * ``before``      -- ``eta_search="bisection"`` (the original 33-candidate search) with the target evaluated
   through the Pyro model (one vectorised ``poutine.condition`` + ``trace`` call and autograd per
-  iteration): the iteration as issue 9 measured it (110 ms at the time). Everything else is today's code
-  (cheaper than the original's: the Stein estimate, the sampler and the toy model's matmul were sped up
-  since), so ``before`` is *faster* than the original iteration and the speed-up is understated.
+  iteration), the original iteration's search and target path. Everything else is the current code (its Stein
+  estimate, sampler and toy model are cheaper than the original's), so ``before`` is faster than the original
+  iteration and the speed-up is understated.
 * ``newton+pyro`` -- today's default search, target still through the Pyro model.
 * ``bisect+fast`` -- the original search with the model's own log-density and closed-form gradient
   (``ToyProblem.target()``, a :class:`~inference.target.GradientTarget`: no trace, no autograd).

@@ -1,4 +1,4 @@
-"""Generic inference for Pyro models: GMM guide with SEMTRUX updates, SVI and NUTS comparisons (SPEC §6).
+"""Generic inference for Pyro models: GMM guide with SEMTRUX updates, SVI and NUTS comparisons (docs/spec.md §6).
 
 Never imports ``ltsgns_pyro``: any Pyro model with a latent vector site per task works.
 """

@@ -1,4 +1,4 @@
-r"""One call that compares inference methods on the same tasks: accuracy against cost (SPEC §6).
+r"""One call that compares inference methods on the same tasks: accuracy against cost (docs/spec.md §6).
 
 .. code-block:: python
 

@@ -1,4 +1,4 @@
-r"""Batched Gaussian mixture algebra (SPEC §6), float64 throughout.
+r"""Batched Gaussian mixture algebra (docs/spec.md §6), float64 throughout.
 
 A batch of ``B`` mixtures, each with ``K`` full-covariance components in ``d`` dimensions:
 

@@ -1,4 +1,4 @@
-r"""NUTS reference posterior for the latent site (``pyro.infer.MCMC``), SPEC §6.
+r"""NUTS reference posterior for the latent site (``pyro.infer.MCMC``), docs/spec.md §6.
 
 The gold standard on small budgets: run NUTS on the model as given (pass only a few tasks' arguments
 to keep it cheap). The model's parameters are held fixed (``poutine.block(hide_types=["param"])``).

@@ -1,4 +1,4 @@
-r"""Gradient-based comparisons through Pyro: ``SVI`` + ``Trace_ELBO`` on the same latent site (SPEC §6).
+r"""Gradient-based comparisons through Pyro: ``SVI`` + ``Trace_ELBO`` on the same latent site (docs/spec.md §6).
 
 Guides that respect the task plate (one parameter set per task): ``AutoNormal`` (a diagonal Gaussian per
 task), ``TaskMVN`` (:class:`~inference.task_guides.TaskMVNGuide`, a full-covariance Gaussian per task),

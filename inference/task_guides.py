@@ -1,4 +1,4 @@
-r"""Per-task SVI guides that respect the model's task plate (SPEC §6 comparison baselines).
+r"""Per-task SVI guides that respect the model's task plate (docs/spec.md §6 comparison baselines).
 
 The task posteriors of a model with a latent vector per task inside ``pyro.plate("tasks", B)`` factorise
 over tasks, so a fair gradient-based baseline has independent parameters per task, sampled inside the

@@ -107,7 +107,8 @@ def _baseline_config(args: argparse.Namespace):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Meta-train a model (SPEC §7) into RUN; ``--resume`` continues from RUN/last.pt (baselines: checkpoint.pt)."""
+    """Meta-train a model (docs/spec.md §7) into RUN; ``--resume`` continues from RUN/last.pt (baselines:
+    checkpoint.pt)."""
     from ltsgns_pyro.train import train
 
     torch_threads(args.threads)
@@ -182,9 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bars")
     r.set_defaults(func=cmd_run)
 
-    t = sub.add_parser("train", help="meta-train LTS-GNS on DIR/{task}_{train,val}.h5 (SPEC §7)")
+    t = sub.add_parser("train", help="meta-train LTS-GNS on DIR/{task}_{train,val}.h5 (docs/spec.md §7)")
     t.add_argument("--method", default="ltsgns", choices=["ltsgns", "mgn", "mgn-m", "mgn-mp"],
-                   help="LTS-GNS or a baseline (SPEC §7)")
+                   help="LTS-GNS or a baseline (docs/spec.md §7)")
     t.add_argument("--config", default=None, help="TOML run config (baselines: ltsgns_pyro.baselines config)")
     t.add_argument("--preset", default=None, help="named preset: plate-paper, tissue-paper, plate-cpu, tissue-cpu, "
                    "plate-tiny; baselines {mgn,mgn-m,mgn-mp}-{plate,tissue}-{paper,cpu,tiny}")
@@ -197,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=cmd_train)
 
-    v = sub.add_parser("evaluate", help="evaluate a trained run on a split (SPEC §7)")
+    v = sub.add_parser("evaluate", help="evaluate a trained run on a split (docs/spec.md §7)")
     v.add_argument("run", help="run folder")
     v.add_argument("--data", required=True, help="data folder")
     v.add_argument("--split", default="test", choices=["train", "val", "test"])

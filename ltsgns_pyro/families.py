@@ -1,4 +1,4 @@
-"""One typed registry of task families: everything task-specific lives here (SPEC §0–3).
+"""One typed registry of task families: everything task-specific lives here (docs/spec.md §0–3).
 
 A :class:`TaskFamily` says how a family's data are generated and stored, how its graphs are connected,
 what its point clouds look like and which model settings it uses. Every other module reads these
@@ -20,7 +20,7 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 
 @dataclass(frozen=True)
 class GraphSettings:
-    """How a family's anchor graphs are connected (SPEC §3; read by ``ltsgns_pyro.graph.GraphSpec``).
+    """How a family's anchor graphs are connected (docs/spec.md §3; read by ``ltsgns_pyro.graph.GraphSpec``).
 
     Attributes:
         has_collider: the scene has a kinematic object (collider or gripper) that becomes graph nodes.
@@ -37,7 +37,7 @@ class GraphSettings:
 
 @dataclass(frozen=True)
 class TaskFamily:
-    """One task family (SPEC §1–5).
+    """One task family (docs/spec.md §1–5).
 
     Attributes:
         name: the family's name (``Trajectory.task``, the HDF5 ``task`` attribute, the CLI argument).
@@ -116,7 +116,7 @@ FAMILIES: dict[str, TaskFamily] = {
             points_per_cloud=850,
             collider_occludes=False,
             surface="all",
-            model_preset={"decoder_hidden": 256},  # paper App. table / SPEC §4: decoder width 256 for tissue
+            model_preset={"decoder_hidden": 256},  # paper App. table / docs/spec.md §4: decoder width 256 for tissue
             prescribed_for_seed=tissue_prescribed_for_seed,
         ),
     )

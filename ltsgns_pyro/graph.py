@@ -1,4 +1,4 @@
-"""Scene state -> graph tensors (SPEC §3).
+"""Scene state -> graph tensors (docs/spec.md §3).
 
 Nodes are the mesh nodes followed by the kinematic nodes (plate: disk collider; tissue: gripper). Node
 features: one-hot node type and the kinematic velocity (zero on mesh nodes). Edge families, each with its
@@ -36,7 +36,7 @@ EDGE_TYPES = ("mesh", "collider", "to_mesh", "from_mesh")
 
 @dataclass(frozen=True)
 class GraphSpec:
-    """Which element types a task's graphs contain, and how they are connected (SPEC §3).
+    """Which element types a task's graphs contain, and how they are connected (docs/spec.md §3).
 
     Feature widths depend only on the spec, so every graph of a task has the same layout.
     """
@@ -151,7 +151,7 @@ def build_graph(
     collider_faces: np.ndarray | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Graph:
-    """One graph at a frame (SPEC §3). Positions in normalised coordinates.
+    """One graph at a frame (docs/spec.md §3). Positions in normalised coordinates.
 
     Args:
         mesh_rest: ``[N, D]`` rest (frame-0) mesh positions: mesh-space edge features.
@@ -271,7 +271,7 @@ def mesh_node_index(graph: Graph) -> torch.Tensor:
 
 
 class AnchorGraphBuilder:
-    """Builds the anchor graph of a trajectory at a frame (SPEC §3); the factory ``TaskSet`` is given.
+    """Builds the anchor graph of a trajectory at a frame (docs/spec.md §3); the factory ``TaskSet`` is given.
 
     The kinematic velocity node feature is the per-frame displacement times ``T`` (velocity per unit
     trajectory time, so its scale does not depend on the number of recorded steps).
@@ -366,7 +366,7 @@ def _same_array(a: np.ndarray | None, b: np.ndarray | None) -> bool:
     return a.shape == b.shape and np.array_equal(a, b)
 
 
-# ---- torch-native batched builder (SPEC §3; for MGN rollouts on predicted positions) -----------------------
+# ---- torch-native batched builder (docs/spec.md §3; for MGN rollouts on predicted positions) -----------------------
 
 
 def radius_pairs(
@@ -420,7 +420,7 @@ def _graph_major(
 
 
 class BatchGraphBuilder:
-    """Batched graphs of one mesh topology built with torch ops only (no NumPy round trip), SPEC §3.
+    """Batched graphs of one mesh topology built with torch ops only (no NumPy round trip), docs/spec.md §3.
 
     :func:`build_graph` is this builder with ``B = 1`` (both tested against an independent brute-force
     reference: ``tests/test_graph_torch.py``); it builds ``B`` states at once and on any positions: the rest frame and

@@ -1,4 +1,4 @@
-"""Built anchor graphs on disk, read back by plain ``os.preadv`` s (issue 13, SPEC §2–3).
+"""Built anchor graphs on disk, read back by plain ``os.preadv`` s (docs/spec.md §2–3).
 
 Building a batch's anchor graphs costs several times more than concatenating cached ones, and a data set
 larger than memory cannot keep its graphs in memory (a plate anchor graph is ~35 kB, 30 per trajectory).

@@ -1,4 +1,4 @@
-"""Task sets larger than memory: trajectories read from HDF5 on demand, an LRU cache bounded in MB (SPEC §2).
+"""Task sets larger than memory: trajectories read from HDF5 on demand, an LRU cache bounded in MB (docs/spec.md §2).
 
 :class:`LazyTaskSet` is a :class:`~ltsgns_pyro.tasks.TaskSet` whose trajectories stay in the file: a batch
 reads the trajectories it needs, decodes and normalises them exactly as the eager reader does, and builds

@@ -1,4 +1,4 @@
-"""Observation terms of the LTS-GNS model (SPEC §5): Gaussian mesh context and Chamfer point-cloud context.
+"""Observation terms of the LTS-GNS model (docs/spec.md §5): Gaussian mesh context and Chamfer point-cloud context.
 
 * Mesh context: ``log N(y_c | ŷ(t_c; z), σ² I)`` summed over context times, mesh nodes and DOFs.
 * Point-cloud context: ``-½ · Σ_c Chamfer(ŷ(t_c; z), P_c) / σ²`` with the two-way Chamfer distance
@@ -18,7 +18,7 @@ from ltsgns_pyro.nearest import compiled_applies, nearest_both_ways, nearest_bot
 
 
 def gaussian_log_likelihood(pred: torch.Tensor, target: torch.Tensor, sigma: float) -> torch.Tensor:
-    """``Σ log N(target | pred, σ²)`` over the last three dims ``[C, N, D]`` -> ``[...]`` (SPEC §5)."""
+    """``Σ log N(target | pred, σ²)`` over the last three dims ``[C, N, D]`` -> ``[...]`` (docs/spec.md §5)."""
     r = (pred - target) / sigma
     const = -math.log(sigma) - 0.5 * math.log(2 * math.pi)
     return (-0.5 * r.square() + const).sum(dim=(-1, -2, -3))
@@ -53,7 +53,7 @@ def _nearest(
 
 
 def chamfer_distance(pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Two-way mean squared nearest-neighbour distance (SPEC §5).
+    """Two-way mean squared nearest-neighbour distance (docs/spec.md §5).
 
     The nearest neighbours are found exactly and without gradient (``ltsgns_pyro.nearest``: on the CPU one
     compiled pass for both directions; elsewhere candidates around the sample mean with a triangle-inequality

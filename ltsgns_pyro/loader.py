@@ -1,4 +1,4 @@
-"""Batch assembly in ``torch.utils.data.DataLoader`` worker processes (SPEC §2, issue 13).
+"""Batch assembly in ``torch.utils.data.DataLoader`` worker processes (docs/spec.md §2).
 
 The main process draws an epoch's plan (:meth:`TaskSet.train_plan` / :meth:`TaskSet.test_plan`: task order,
 context sizes and frames, every random draw); workers only assemble batches from specs, which involves no

@@ -1,4 +1,4 @@
-"""The LTS-GNS generative model as a Pyro model (SPEC §5; paper §4, eqs. for p_θ(y | x, z, G) p(z)).
+"""The LTS-GNS generative model as a Pyro model (docs/spec.md §5; paper §4, eqs. for p_θ(y | x, z, G) p(z)).
 
     plate "tasks" (size = all tasks of the id space, subsample = batch.task_ids):
         z_l ~ p(z)                                 (N(0, I), or a fixed random GMM)
@@ -44,7 +44,7 @@ from ltsgns_pyro.tasks import TaskBatch
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Hyper-parameters of the model (defaults: the paper's plate setting, SPEC §4–5); frozen.
+    """Hyper-parameters of the model (defaults: the paper's plate setting, docs/spec.md §4–5); frozen.
 
     ``sigma`` is the observation noise of the likelihood of the Pyro model and of :meth:`LTSGNS.target`
     (0.01); ``target(batch, sigma=...)`` takes another σ explicitly (the reference used σ = 1 for the θ loss).
@@ -64,8 +64,8 @@ class ModelConfig:
     prior_components: int = 3
     prior_seed: int = 0
     split_first_layer: bool = True
-    auto_scale: bool = True  # the reference LTS-GNS configs set auto_scale_basis: True (SPEC §4)
-    basis: str = "phase"  # ProDMP RBFs in the phase (Li et al. 2023) or "time" (SPEC §4)
+    auto_scale: bool = True  # the reference LTS-GNS configs set auto_scale_basis: True (docs/spec.md §4)
+    basis: str = "phase"  # ProDMP RBFs in the phase (Li et al. 2023) or "time" (docs/spec.md §4)
     tau_min: float = 0.3
     tau_range: float = 3.0
     decoder_init_scale: float = 1.0  # NodeDecoder output_init_scale: initial weight/goal outputs × this
@@ -117,7 +117,7 @@ class Encoding(NamedTuple):
 
 
 class LTSGNS(PyroModule):
-    """LTS-GNS model ``p_θ(y | t, z, G) p(z)``; ``forward(batch)`` is the Pyro model (SPEC §5)."""
+    """LTS-GNS model ``p_θ(y | t, z, G) p(z)``; ``forward(batch)`` is the Pyro model (docs/spec.md §5)."""
 
     def __init__(self, spec: GraphSpec, config: ModelConfig | None = None) -> None:
         super().__init__()
@@ -227,7 +227,7 @@ class LTSGNS(PyroModule):
         return batch.surface_nodes.to(batch.anchor_pos.device)
 
     def _context_log_factor(self, batch: TaskBatch, pred: torch.Tensor, sigma: float) -> torch.Tensor:
-        """The context term (SPEC §5) of ``pred [..., B, C, N', D]``: the predictions at :meth:`_context_nodes`
+        """The context term (docs/spec.md §5) of ``pred [..., B, C, N', D]``: the predictions at :meth:`_context_nodes`
         (for point clouds N' = Ns surface nodes, or all N nodes when the surface is the whole mesh)."""
         if batch.context_pos is not None:
             return gaussian_log_likelihood(pred, batch.context_pos, sigma)

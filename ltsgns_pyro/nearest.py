@@ -1,4 +1,4 @@
-"""Exact nearest neighbours between predicted surface points and point clouds, both ways (SPEC §5, Chamfer).
+"""Exact nearest neighbours between predicted surface points and point clouds, both ways (docs/spec.md §5, Chamfer).
 
 The Chamfer term needs, for every sample of z and every context frame, the nearest cloud point of each
 predicted surface point and the nearest predicted point of each cloud point, by the squared distances
@@ -113,7 +113,7 @@ def chamfer_terms(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """From :func:`nearest_both_ways`'s indices, without gradient: ``v = pred − cloud[idx_pc]`` ``[*lead, P1, D]``,
     and per predicted point the count ``n [*lead, P1]`` of real cloud points whose nearest it is and
-    ``U = Σ (c_q − p_j)`` over them ``[*lead, P1, D]`` (the Chamfer's value and gradient terms, SPEC §5).
+    ``U = Σ (c_q − p_j)`` over them ``[*lead, P1, D]`` (the Chamfer's value and gradient terms, docs/spec.md §5).
     Compiled (one pass); only where :func:`compiled_applies`."""
     kernel = _compiled_terms()
     if kernel is None or not compiled_applies(pred):

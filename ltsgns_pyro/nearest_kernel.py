@@ -1,4 +1,4 @@
-"""Compiled exact two-way nearest-neighbour search for CPU tensors (SPEC §5, Chamfer; used by ``nearest.py``).
+"""Compiled exact two-way nearest-neighbour search for CPU tensors (docs/spec.md §5, Chamfer; used by ``nearest.py``).
 
 One pass over every (cloud point, predicted point) pair of a frame, nothing stored but four rows of distances:
 rows of squared distances ``d̃ = fl(Σ_k (c_k − p_k)²)`` from four points of one set to all points of the other

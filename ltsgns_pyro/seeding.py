@@ -1,4 +1,4 @@
-"""The project's seed streams in one place (SPEC §0, determinism).
+"""The project's seed streams in one place (docs/spec.md §0, determinism).
 
 Every seeded draw in ``ltsgns_pyro`` takes its seed from :func:`stream_seed` ``(base_seed, stream, *keys)``,
 i.e. :func:`inference.rng.derive_seed` (SplitMix64 key derivation) with one of the named :class:`Stream`

@@ -1,4 +1,4 @@
-"""Meta-learning tasks and batches, typed with the graphs they carry (SPEC §0, §2).
+"""Meta-learning tasks and batches, typed with the graphs they carry (docs/spec.md §0, §2).
 
 A *task* is a trajectory seen from an anchor frame ``t0``: the anchor graph (mesh at ``t0``, rest mesh for
 mesh-space edge features, kinematic object and its velocity) plus ``C`` context frames from the anchor's
@@ -93,7 +93,7 @@ def apply_prescribed(pred: torch.Tensor, batch: TaskBatch) -> torch.Tensor:
 
 
 def batch_size_for(context_size: int, batch_cost: float) -> int:
-    """``floor(batch_cost / (0.8 + 0.2·C))``, at least 1 (paper appendix, SPEC §2)."""
+    """``floor(batch_cost / (0.8 + 0.2·C))``, at least 1 (paper appendix, docs/spec.md §2)."""
     return max(1, int(np.floor(batch_cost / (0.8 + 0.2 * context_size) + 1e-9)))
 
 
@@ -234,7 +234,7 @@ class TaskBatch:
             raise ValueError("TaskBatch.prescribed_pos: must be 0 at nodes that are not prescribed")
 
     def without_truth(self) -> TaskBatch:
-        """This batch without the evaluation truth ``target_pos`` (what a predictor is given, SPEC §7); the
+        """This batch without the evaluation truth ``target_pos`` (what a predictor is given, docs/spec.md §7); the
         boundary condition ``prescribed`` / ``prescribed_pos`` and ``target_steps`` stay."""
         return replace(self, target_pos=None)
 
@@ -548,7 +548,7 @@ class TaskSet:
         resample: bool = True,
         seed: int = 0,
     ) -> Iterator[TaskBatch]:
-        """One epoch over all auxiliary tasks in shuffled order (SPEC §2); deterministic in (seed, epoch).
+        """One epoch over all auxiliary tasks in shuffled order (docs/spec.md §2); deterministic in (seed, epoch).
 
         Batches are in the ``"train"`` id space: ``task_ids`` index a table of ``num_train_tasks`` rows.
         :meth:`train_plan` gives the same batches as :class:`BatchSpec` s (for assembly elsewhere, e.g. in

@@ -1,4 +1,4 @@
-"""MGN, MGN(M), MGN(MP) (SPEC §7): noise correction, normalisers, rollouts, rebuilt graphs, ν input, z ≡ 0."""
+"""MGN, MGN(M), MGN(MP) (docs/spec.md §7): noise correction, normalisers, rollouts, rebuilt graphs, ν input, z ≡ 0."""
 
 from __future__ import annotations
 
@@ -255,7 +255,7 @@ def test_presets_are_valid_and_round_trip():
     assert preset("mgn-mp-plate-paper").mp.decoder_hidden == 128
     from ltsgns_pyro.train.config import preset as ltsgns_preset
 
-    for task, budget in (("plate", 1800.0), ("tissue", 3600.0)):  # one budget for every *-cpu method (issue 11)
+    for task, budget in (("plate", 1800.0), ("tissue", 3600.0)):  # one budget for every *-cpu method
         assert ltsgns_preset(f"{task}-cpu").train.max_wall_s == budget
         assert preset(f"mgn-mp-{task}-cpu").mp == ltsgns_preset(f"{task}-cpu").model  # LTS-GNS with z = 0
         assert all(preset(f"{m}-{task}-cpu").max_wall_s == budget for m in ("mgn", "mgn-m", "mgn-mp"))

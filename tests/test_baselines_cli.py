@@ -1,4 +1,5 @@
-"""``ltsgns train --method mgn|mgn-m|mgn-mp`` and ``ltsgns evaluate`` of a baseline run (SPEC §7): one code path."""
+"""``ltsgns train --method mgn|mgn-m|mgn-mp`` and ``ltsgns evaluate`` of a baseline run (docs/spec.md §7): one code
+path."""
 
 from __future__ import annotations
 

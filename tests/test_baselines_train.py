@@ -1,4 +1,5 @@
-"""Baseline training (SPEC §7): deterministic seeding, checkpoint/resume, refusals, tiny end-to-end per method."""
+"""Baseline training (docs/spec.md §7): deterministic seeding, checkpoint/resume, refusals, tiny end-to-end per
+method."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Data-set generation and the command line (SPEC §1–2): files, determinism, rejected draws, show, export."""
+"""Data-set generation and the command line (docs/spec.md §1–2): files, determinism, rejected draws, show, export."""
 
 from __future__ import annotations
 

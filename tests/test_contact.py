@@ -1,4 +1,4 @@
-"""Contact convergence tests (SPEC §1, issue 7): segment gaps, velocity consistency, time refinement."""
+"""Contact convergence tests (docs/spec.md §1): segment gaps, velocity consistency, time refinement."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from ltsgns_pyro.scenes import Simulator, build_plate_scene, generate_plate
 from ltsgns_pyro.scenes.contact import segment_gaps
 from ltsgns_pyro.scenes.refinement import edge_penetration, relative_rms
 
-# seeds whose disk lands near a top corner or on an edge midpoint (the hard cases of issue 7)
+# seeds whose disk lands near a top corner or on an edge midpoint (the hard cases for contact)
 HARD = (53917133, 1835504127, 3831201730)
 
 
@@ -48,7 +48,7 @@ def test_edge_penetration_below_tolerance(seed):
 
 
 def test_plate_contact_converges_under_refinement():
-    """Default sub-steps vs 4x refined: <= 1 % RMS of the largest displacement (issue 7)."""
+    """Default sub-steps vs 4x refined: <= 1 % RMS of the largest displacement."""
     a = generate_plate(HARD[0], 0.49)
     b = generate_plate(HARD[0], 0.49, substeps=4 * a.params["substeps"])
     assert a.params["substeps"] == 2 and b.params["substeps"] == 8

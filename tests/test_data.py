@@ -1,4 +1,4 @@
-"""HDF5 storage, normalisation, point clouds and meshio export (SPEC §2), on synthetic trajectories."""
+"""HDF5 storage, normalisation, point clouds and meshio export (docs/spec.md §2), on synthetic trajectories."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Node decoder and trajectory head (SPEC §4): split vs concat, [S, B] broadcasting, flat batches."""
+"""Node decoder and trajectory head (docs/spec.md §4): split vs concat, [S, B] broadcasting, flat batches."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Data-parallel meta-training (issue 13): 2 gloo processes launched by torchrun on CPU give the θ (and guide
+"""Data-parallel meta-training: 2 gloo processes launched by torchrun on CPU give the θ (and guide
 table, and Adam state) of a single-process run over the same global batches, and a 2-rank checkpoint resumes on
 1 rank."""
 

@@ -1,4 +1,4 @@
-"""Evaluation metrics (SPEC §7) on closed forms: t = 0 excluded, last step, calibration of a known Gaussian."""
+"""Evaluation metrics (docs/spec.md §7) on closed forms: t = 0 excluded, last step, calibration of a known Gaussian."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""One home per task family (issue 8 §3): the registry is what the other layers read; a new family is one entry."""
+"""One home per task family: the registry is what the other layers read; a new family is one entry."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def test_the_registry_is_what_the_layers_read():
         assert (spec.dim, spec.radius, spec.collider_edges) == (fam.dim, fam.graph.radius, fam.graph.collider_edges)
         assert ModelConfig.for_family(name).sigma == fam.sigma
         assert fam.nu_range == NU_RANGE  # the generators' uniform ν range
-    # the paper's decoder width (App. table, SPEC §4): 128 plate, 256 tissue, also in the baselines' presets
+    # the paper's decoder width (App. table, docs/spec.md §4): 128 plate, 256 tissue, also in the baselines' presets
     widths = [ModelConfig.for_family(name).decoder_hidden for name in ("plate", "tissue")]
     assert widths == [128, 256]
     assert preset("mgn-mp-tissue-paper").mp == ModelConfig.for_family("tissue", latent=128, num_blocks=5, repeats=2)

@@ -1,4 +1,4 @@
-"""FEM kernel tests (SPEC §1): forces vs energy, patch tests, stiffness properties, scikit-fem oracle."""
+"""FEM kernel tests (docs/spec.md §1): forces vs energy, patch tests, stiffness properties, scikit-fem oracle."""
 
 from __future__ import annotations
 

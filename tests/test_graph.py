@@ -1,4 +1,4 @@
-"""Graph construction (SPEC §3): features, declared element types only, batching, invariances."""
+"""Graph construction (docs/spec.md §3): features, declared element types only, batching, invariances."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Torch-native batched graph builder (SPEC §3): it and ``build_graph`` (the builder with B = 1) equal an
+"""Torch-native batched graph builder (docs/spec.md §3): it and ``build_graph`` (the builder with B = 1) equal an
 independent brute-force reference per graph, also on moved positions."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from ltsgns_pyro.scenes.mesh import edges_from_cells
 
 
 def brute_force_graph(spec, rest, now, edges, coll, vel, collider_faces):
-    """SPEC §3 spelled out with Python loops: (edge_index [2, E], edge_features [E, F], node_features)."""
+    """docs/spec.md §3 spelled out with Python loops: (edge_index [2, E], edge_features [E, F], node_features)."""
     types = list(spec.edge_types)
     n, m = len(rest), len(coll)
 

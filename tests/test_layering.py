@@ -1,4 +1,4 @@
-"""SPEC §0: layers import only downward, and ``inference/`` never imports ``ltsgns_pyro``."""
+"""docs/spec.md §0: layers import only downward, and ``inference/`` never imports ``ltsgns_pyro``."""
 
 from __future__ import annotations
 
@@ -66,7 +66,7 @@ def test_layers_import_only_downward(path):
     if path.name == "__init__.py" and path.parent.name == "ltsgns_pyro":
         return
     layer = layer_of(path)
-    assert layer in ALLOWED, f"unknown layer {layer!r}: add it to ALLOWED with its place in SPEC §0"
+    assert layer in ALLOWED, f"unknown layer {layer!r}: add it to ALLOWED with its place in docs/spec.md §0"
     for m in imported_modules(path):
         parts = m.split(".")
         if parts[0] != "ltsgns_pyro" or len(parts) == 1:

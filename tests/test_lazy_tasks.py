@@ -1,4 +1,4 @@
-"""Data sets larger than memory (issue 13, SPEC §2): lazy task set, byte-bounded cache, DataLoader workers."""
+"""Data sets larger than memory (docs/spec.md §2): lazy task set, byte-bounded cache, DataLoader workers."""
 
 from __future__ import annotations
 

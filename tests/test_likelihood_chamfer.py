@@ -1,4 +1,4 @@
-"""The Chamfer term (SPEC §5) equals the brute-force formula in value, gradient and second derivative: the
+"""The Chamfer term (docs/spec.md §5) equals the brute-force formula in value, gradient and second derivative: the
 searches of ``ltsgns_pyro.nearest`` (every test twice: the compiled CPU search, and the torch searches other
 devices use) with padded clouds and masks, empty clouds, broadcast sample dims, near ties; finite differences
 through the point-cloud target of the model."""

@@ -1,4 +1,4 @@
-"""Locking and patch tests of the tissue's quadratic tetrahedra (SPEC §1, issue 7)."""
+"""Locking and patch tests of the tissue's quadratic tetrahedra (docs/spec.md §1)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The fast tissue solver (issue 7, speed): matrix-free stiffness products, grouped K₀, the reused ordering of
+"""The fast tissue solver: matrix-free stiffness products, grouped K₀, the reused ordering of
 the preconditioner, the drift rule and the batched polar decomposition, each against a direct computation."""
 
 from __future__ import annotations

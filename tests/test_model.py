@@ -1,4 +1,4 @@
-"""The Pyro model (SPEC §5): site shapes, vectorised samples, encoder reuse, gradients, Chamfer, bad input."""
+"""The Pyro model (docs/spec.md §5): site shapes, vectorised samples, encoder reuse, gradients, Chamfer, bad input."""
 
 from __future__ import annotations
 

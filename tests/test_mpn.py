@@ -1,4 +1,4 @@
-"""Message passing network (SPEC §4): gradients, equivariance, split first layer, batching, isolated nodes."""
+"""Message passing network (docs/spec.md §4): gradients, equivariance, split first layer, batching, isolated nodes."""
 
 from __future__ import annotations
 

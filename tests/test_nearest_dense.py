@@ -1,4 +1,5 @@
-"""The dense two-way search of ``ltsgns_pyro.nearest`` (SPEC §5, Chamfer) at sizes where its two-level arg-minima
+"""The dense two-way search of ``ltsgns_pyro.nearest`` (docs/spec.md §5, Chamfer) at sizes where its two-level
+arg-minima
 run (``P1, P2 ≥ 64``, not multiples of the group sizes): exactly the brute-force minima and ``min``'s first index
 on ties, for wide and clustered samples, exact ties, masked/padded clouds, NaN samples, float32 and float64,
 one block or many; and the sampled search (which falls back to it for wide samples) on the same scenes."""

@@ -1,4 +1,4 @@
-"""Prescribed mesh nodes (SPEC §1, §7): the scenes' boundary sets on the recorded mesh, stored in the data
+"""Prescribed mesh nodes (docs/spec.md §1, §7): the scenes' boundary sets on the recorded mesh, stored in the data
 (schema 2, derived for schema 1 files), masked in MGN's noise and loss, following the data in rollouts; and
 the same boundary condition for every evaluated method (``TaskBatch.prescribed_pos``, ``apply_prescribed``)."""
 

@@ -1,4 +1,4 @@
-"""ProDMP basis definition, closed form vs RK4, interpolation, numerical safety and gradients (SPEC §4)."""
+"""ProDMP basis definition, closed form vs RK4, interpolation, numerical safety and gradients (docs/spec.md §4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The task plate as Pyro means it (issue 8 §1): guides x ELBOs x {full batch, subsampled plate} on LTS-GNS.
+"""The task plate as Pyro means it: guides x ELBOs x {full batch, subsampled plate} on LTS-GNS.
 
 The model's plate is ``pyro.plate("tasks", size=N, subsample=batch.task_ids)``. Every ELBO estimate is checked
 against the closed expression ``(N / B) Σ_b [log p̃_b(z_b) − log q_b(z_b)]`` computed outside Pyro from the model's

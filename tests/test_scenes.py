@@ -1,4 +1,4 @@
-"""Scene / simulator / generator tests (SPEC §1): full trajectories, declared effects only, bad input."""
+"""Scene / simulator / generator tests (docs/spec.md §1): full trajectories, declared effects only, bad input."""
 
 from __future__ import annotations
 

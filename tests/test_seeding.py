@@ -1,4 +1,4 @@
-"""One seeding scheme (issue 8 §3): the named seed streams live in ``ltsgns_pyro.seeding`` and are distinct."""
+"""One seeding scheme: the named seed streams live in ``ltsgns_pyro.seeding`` and are distinct."""
 
 from __future__ import annotations
 

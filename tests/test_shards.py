@@ -1,4 +1,4 @@
-"""Sharded generation and merge (issue 13, SPEC §2): sharded + merged equals the unsharded run bit for bit."""
+"""Sharded generation and merge (docs/spec.md §2): sharded + merged equals the unsharded run bit for bit."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Sub-steps by accuracy and bad input (SPEC §1, issue 7): overrides, recording, clear errors."""
+"""Sub-steps by accuracy and bad input (docs/spec.md §1): overrides, recording, clear errors."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Meta-learning tasks (SPEC §2): batch-cost rule, context sampling, test tasks, point-cloud context."""
+"""Meta-learning tasks (docs/spec.md §2): batch-cost rule, context sampling, test tasks, point-cloud context."""
 
 from __future__ import annotations
 

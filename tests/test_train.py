@@ -1,4 +1,5 @@
-"""Meta-training (SPEC §7): θ step, checkpoints, SIGKILL + resume bit-identical, divergence, refused checkpoints,
+"""Meta-training (docs/spec.md §7): θ step, checkpoints, SIGKILL + resume bit-identical, divergence, refused
+checkpoints,
 evaluation outputs and a reduced main job."""
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Run configs (SPEC §7): presets from the paper's appendix table, TOML round trip, errors naming key and file."""
+"""Run configs (docs/spec.md §7): presets from the paper's appendix table, TOML round trip, errors naming key and
+file."""
 
 from __future__ import annotations
 

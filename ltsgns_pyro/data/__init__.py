@@ -1,1 +1,1 @@
-"""HDF5 datasets, data-set generation and point clouds (SPEC §2)."""
+"""HDF5 datasets, data-set generation and point clouds (docs/spec.md §2)."""

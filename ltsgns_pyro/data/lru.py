@@ -1,4 +1,4 @@
-"""A least-recently-used cache bounded in bytes (the lazy task set's trajectory and graph cache, SPEC §2)."""
+"""A least-recently-used cache bounded in bytes (the lazy task set's trajectory and graph cache, docs/spec.md §2)."""
 
 from __future__ import annotations
 

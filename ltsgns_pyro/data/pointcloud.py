@@ -1,4 +1,4 @@
-"""Point clouds of the deformed object as a camera would see it (SPEC §1, context for inference).
+"""Point clouds of the deformed object as a camera would see it (docs/spec.md §1, context for inference).
 
 * 2D (plate): points on the outline of the deformed mesh (boundary edges, length-weighted), minus the part
   hidden behind the collider disk.

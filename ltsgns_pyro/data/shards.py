@@ -1,4 +1,4 @@
-"""Sharded data generation and the merge of shard files into the usual split files (SPEC §2).
+"""Sharded data generation and the merge of shard files into the usual split files (docs/spec.md §2).
 
 ``generate_dataset(..., shard=(I, N))`` generates only the trajectories whose position ``j`` in the run's job
 list (all splits in order ``train, val, test``, indices ascending) satisfies ``j % N == I``, with the same

@@ -1,4 +1,4 @@
-"""Networks: message passing network, ProDMP basis, decoders (SPEC §4).
+"""Networks: message passing network, ProDMP basis, decoders (docs/spec.md §4).
 
 Works on plain tensors only (no imports from other ``ltsgns_pyro`` packages).
 

@@ -1,4 +1,4 @@
-"""Node decoder and trajectory head (SPEC §4 "Decoder", LTS-GNS §4: ``z`` concatenated to every node).
+"""Node decoder and trajectory head (docs/spec.md §4 "Decoder", LTS-GNS §4: ``z`` concatenated to every node).
 
 :class:`NodeDecoder` maps mesh-node latents ``h`` and a task latent ``z`` to per-node ProDMP parameters
 (:class:`ProDMPParameters`); :class:`TrajectoryHead` turns those plus anchor positions and query times
@@ -32,7 +32,7 @@ class ProDMPParameters(NamedTuple):
 
 
 class NodeDecoder(nn.Module):
-    """``MLP([h_n, z]) -> (w [D, W], g [D], tau)`` per mesh node (SPEC §4).
+    """``MLP([h_n, z]) -> (w [D, W], g [D], tau)`` per mesh node (docs/spec.md §4).
 
     The MLP is ``Linear(H + d, hidden) -> LeakyReLU -> [Linear(hidden, hidden) -> LeakyReLU]*
     -> Linear(hidden, D (W + 1) + 1)`` with ``num_hidden_layers`` hidden layers (default 2) of width
@@ -105,7 +105,7 @@ class NodeDecoder(nn.Module):
 
 
 class TrajectoryHead(nn.Module):
-    """ProDMP parameters + anchor positions + query times -> positions ``[..., Q, N, D]`` (SPEC §4).
+    """ProDMP parameters + anchor positions + query times -> positions ``[..., Q, N, D]`` (docs/spec.md §4).
 
     Initial state: ``y_b = y0`` (the anchor positions), ``y'_b = 0`` unless ``dy0`` is given.
 

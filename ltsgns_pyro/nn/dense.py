@@ -1,4 +1,4 @@
-"""The affine map ``y = x Wᵀ + b`` of every layer in ``ltsgns_pyro.nn`` (SPEC §4), with a faster CPU kernel.
+"""The affine map ``y = x Wᵀ + b`` of every layer in ``ltsgns_pyro.nn`` (docs/spec.md §4), with a faster CPU kernel.
 
 PyTorch's CPU ``addmm`` goes to its BLAS (MKL), which on AMD processors runs its AVX2 code path even where
 the core has AVX-512: a ``[2028, 128] x [128, 128]`` product ran at 98 GFLOP/s on one Zen 5 core, against

@@ -1,4 +1,4 @@
-"""Two steps of every message-passing update fused into one pass each, for prediction (SPEC §4, MGN eqs. 1-2).
+"""Two steps of every message-passing update fused into one pass each, for prediction (docs/spec.md §4, MGN eqs. 1-2).
 
 * :func:`edge_preactivation`: ``LeakyReLU(W3 e + b + (W1 h)[src] + (W2 h)[dst])``, the hidden layer of the
   edge MLP in split form (``mpn.py``), gathered and activated in place (bit-identical to the torch ops:

@@ -1,4 +1,4 @@
-"""Small MLP building blocks shared by the MPN and the decoders (SPEC §4).
+"""Small MLP building blocks shared by the MPN and the decoders (docs/spec.md §4).
 
 Reading of the paper's "1-layer MLP" (LTS-GNS §5 / App. "Message passing blocks ... 1-layer MLPs"):
 one hidden layer, i.e. ``Linear -> LeakyReLU -> Linear``. The embeddings are a single ``Linear`` to the
@@ -43,7 +43,7 @@ class MLP(nn.Module):
 
 
 class Embedding(nn.Module):
-    """Input embedding of the MPN (SPEC §4 "embeddings (1-layer MLP to H)").
+    """Input embedding of the MPN (docs/spec.md §4 "embeddings (1-layer MLP to H)").
 
     ``LayerNorm(Linear(x))``: a single affine map to the latent size, normalised so that the scale of
     raw features (one-hot types next to small relative positions) does not set the scale of the latents.

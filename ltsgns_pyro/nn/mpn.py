@@ -1,10 +1,10 @@
-"""Message passing network (SPEC §4; MeshGraphNets ``core_model.py`` style: encode, process).
+"""Message passing network (docs/spec.md §4; MeshGraphNets ``core_model.py`` style: encode, process).
 
 Shapes: ``N`` nodes and ``E`` directed edges of one graph or of many graphs concatenated with index
 offsets (nothing here is graph-specific); ``edge_index[0]`` = source, ``edge_index[1]`` = destination;
 messages flow source -> destination and a node aggregates its *incoming* edges.
 
-Equations (Pfaff et al. 2021, eqs. 1-2, with the LTS-GNS choices of SPEC §4):
+Equations (Pfaff et al. 2021, eqs. 1-2, with the LTS-GNS choices of docs/spec.md §4):
 
 * edge update  e'_ij = e_ij + LN(MLP_e([h_i, h_j, e_ij]))           -> :class:`EdgeUpdate`
 * node update  h'_j  = h_j  + LN(MLP_v([h_j, mean_{i->j} e'_ij]))   -> :class:`NodeUpdate`
@@ -32,7 +32,7 @@ from ltsgns_pyro.nn.mlp import MLP, NEGATIVE_SLOPE, Embedding
 
 
 def scatter_mean(values: torch.Tensor, index: torch.Tensor, inv_count: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values [E, H]`` grouped by ``index [E]`` -> ``[N, H]`` (SPEC §4 mean aggregation).
+    """Mean of ``values [E, H]`` grouped by ``index [E]`` -> ``[N, H]`` (docs/spec.md §4 mean aggregation).
 
     ``inv_count [N]`` is ``1 / max(count, 1)`` (see :func:`inverse_in_degree`), so nodes without incoming
     edges get exactly zero. Uses native ``index_add``.
@@ -49,7 +49,7 @@ def inverse_in_degree(dst: torch.Tensor, num_nodes: int, dtype: torch.dtype) -> 
 
 
 class EdgeUpdate(nn.Module):
-    """Edge update ``e' = e + LN(MLP([h_src, h_dst, e]))`` (MGN eq. 1, SPEC §4).
+    """Edge update ``e' = e + LN(MLP([h_src, h_dst, e]))`` (MGN eq. 1, docs/spec.md §4).
 
     The MLP is ``Linear(3H, hidden) -> LeakyReLU -> Linear(hidden, H)``; its first ``Linear`` holds the
     stacked weight ``W = [W1 | W2 | W3]`` used by both evaluation modes.
@@ -84,7 +84,7 @@ class EdgeUpdate(nn.Module):
 
 
 class NodeUpdate(nn.Module):
-    """Node update ``h' = h + LN(MLP([h, mean of incoming e']))`` (MGN eq. 2, SPEC §4)."""
+    """Node update ``h' = h + LN(MLP([h, mean of incoming e']))`` (MGN eq. 2, docs/spec.md §4)."""
 
     def __init__(self, latent: int, hidden: int | None = None) -> None:
         super().__init__()
@@ -119,7 +119,7 @@ class MessagePassingBlock(nn.Module):
 
 
 class MessagePassingNetwork(nn.Module):
-    """Encoder + processor of SPEC §4: embeddings, ``num_blocks`` blocks each applied ``repeats`` times.
+    """Encoder + processor of docs/spec.md §4: embeddings, ``num_blocks`` blocks each applied ``repeats`` times.
 
     Args:
         node_in, edge_in: raw node / edge feature sizes.

@@ -1,4 +1,4 @@
-"""ProDMP: probabilistic dynamic movement primitives in closed form (SPEC §4; Li et al. 2023).
+"""ProDMP: probabilistic dynamic movement primitives in closed form (docs/spec.md §4; Li et al. 2023).
 
 Implemented from the maths below (not from mp_pytorch).
 
@@ -53,7 +53,7 @@ AUTO_SCALE_S_MAX = 6.0  # auto-scaling takes each column's signed maximum over s
 
 
 class ProDMP(nn.Module):
-    """Closed-form ProDMP with a precomputed float64 weight basis (SPEC §4).
+    """Closed-form ProDMP with a precomputed float64 weight basis (docs/spec.md §4).
 
     Args:
         num_basis: number of RBF weights W (10).
@@ -235,7 +235,7 @@ class ProDMP(nn.Module):
         self, weights: torch.Tensor, goal: torch.Tensor, tau: torch.Tensor, y0: torch.Tensor,
         times: torch.Tensor, dy0: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """``y(t)`` of the closed form above -> ``[..., Q]`` (SPEC §4).
+        """``y(t)`` of the closed form above -> ``[..., Q]`` (docs/spec.md §4).
 
         Args:
             weights: ``[..., W]``; goal, tau, y0 (and dy0, velocity dy/dt at t = 0, default 0): ``[...]``.
@@ -272,7 +272,7 @@ class ProDMP(nn.Module):
 
 def tau_from_logit(o: torch.Tensor, tau_min: float, tau_range: float) -> torch.Tensor:
     """Per-node time constant ``tau = tau_min + tau_range * sigmoid(o)`` in ``(tau_min, tau_min + tau_range)``
-    (SPEC §4; both from ``ModelConfig``: 0.3 and 3, i.e. ``(0.3, 3.3)``)."""
+    (docs/spec.md §4; both from ``ModelConfig``: 0.3 and 3, i.e. ``(0.3, 3.3)``)."""
     return tau_min + tau_range * torch.sigmoid(o)
 
 

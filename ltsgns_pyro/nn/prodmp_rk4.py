@@ -1,4 +1,4 @@
-"""Explicit RK4 integration of the ProDMP ODE, the reference for tests and benchmarks (SPEC §4).
+"""Explicit RK4 integration of the ProDMP ODE, the reference for tests and benchmarks (docs/spec.md §4).
 
 Integrates the *same* system as :class:`~ltsgns_pyro.nn.prodmp.ProDMP`, but in trajectory time ``t`` and
 without any basis precomputation (the forcing is evaluated directly from the RBFs at each RK4 stage

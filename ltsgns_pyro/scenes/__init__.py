@@ -1,4 +1,4 @@
-"""Ground-truth FEM simulator: scenes made of declared effects (SPEC §1).
+"""Ground-truth FEM simulator: scenes made of declared effects (docs/spec.md §1).
 
 Public API: :class:`Scene` + :class:`EffectSpec` (a scene as data), :func:`simulate` /
 :class:`Simulator` (linearly implicit backward Euler over the declared effects only), the effect

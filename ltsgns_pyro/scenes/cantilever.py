@@ -1,4 +1,4 @@
-"""Cantilever bending check of the 3D elements against Euler–Bernoulli beam theory (SPEC §1, locking).
+"""Cantilever bending check of the 3D elements against Euler–Bernoulli beam theory (docs/spec.md §1, locking).
 
 A strip of the tissue's discretisation (length ``L = 0.1`` along y, thickness ``t = 5 mm`` along z, width
 one in-plane cell) is clamped at ``y = 0`` (all nodes there fixed) and loaded by its own weight along

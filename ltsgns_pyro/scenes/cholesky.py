@@ -1,4 +1,4 @@
-"""Sparse Cholesky factorisation of the step matrix with CHOLMOD (SPEC §1 solver facts): the preconditioner.
+"""Sparse Cholesky factorisation of the step matrix with CHOLMOD (docs/spec.md §1 solver facts): the preconditioner.
 
 The step matrix ``A = M + h D + h² K`` is SPD, so a Cholesky factor ``A = L Lᵀ`` is all the preconditioner
 needs. SuperLU (``solver.SymbolicReuse``) factorises it as a general ``L U``: twice the work, both triangles

@@ -1,4 +1,4 @@
-"""Kinematic rigid disk / sphere colliders (SPEC §1, effects ``disk_contact`` and ``sphere_contact``).
+"""Kinematic rigid disk / sphere colliders (docs/spec.md §1, effects ``disk_contact`` and ``sphere_contact``).
 
 Contact model (frictionless, inelastic, segment-to-collider, solved inside the implicit step):
 

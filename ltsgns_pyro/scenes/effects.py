@@ -1,4 +1,4 @@
-"""Effects a scene can declare (SPEC §1); ``registry.py`` maps their names to these classes.
+"""Effects a scene can declare (docs/spec.md §1); ``registry.py`` maps their names to these classes.
 
 Every effect is a small class, vectorised over its elements or nodes. The simulator calls only the hooks
 an effect overrides:

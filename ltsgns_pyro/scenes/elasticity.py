@@ -1,4 +1,4 @@
-"""Corotational linear P1 elasticity, vectorised over elements (SPEC §1, effect ``Elasticity``).
+"""Corotational linear P1 elasticity, vectorised over elements (docs/spec.md §1, effect ``Elasticity``).
 
 Triangles are plane stress (unit thickness), tetrahedra are 3D. With the deformation gradient
 ``F = Σ_a x_a g_aᵀ`` (``g_a`` the constant P1 shape-function gradients) and its polar decomposition

@@ -1,4 +1,4 @@
-"""Pick the element formulation from the cell width (SPEC §1): P1 triangles/tets or P2 (10-node) tets.
+"""Pick the element formulation from the cell width (docs/spec.md §1): P1 triangles/tets or P2 (10-node) tets.
 
 :func:`shared_element_model` returns one model per (mesh, material) from a small cache: a simulator builds
 the same reference model three times (geometry checks, lumped mass, and elasticity when ``E = 1, ν = 0``),

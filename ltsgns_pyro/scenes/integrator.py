@@ -1,4 +1,4 @@
-"""Linearly implicit backward Euler over the declared effects (SPEC §1, integrator).
+"""Linearly implicit backward Euler over the declared effects (docs/spec.md §1, integrator).
 
 One sub-step of length ``h`` solves, on the free DOFs only,
 
@@ -283,7 +283,7 @@ class Simulator:
 
 
 def simulate(scene: Scene, num_steps: int, settle_iterations: int = 0) -> SimulationResult:
-    """Build ``scene``'s declared effects and record ``num_steps`` frames (SPEC §1).
+    """Build ``scene``'s declared effects and record ``num_steps`` frames (docs/spec.md §1).
 
     ``settle_iterations > 0`` first brings the scene to quasi-static equilibrium (e.g. under gravity) at
     ``t = 0``; frame 0 is that state.

@@ -1,4 +1,4 @@
-"""Structured meshes used by the scenes (SPEC §1): trapezoid plates, disk colliders and tet slabs.
+"""Structured meshes used by the scenes (docs/spec.md §1): trapezoid plates, disk colliders and tet slabs.
 
 All functions are vectorised with numpy and return ``float64`` positions and ``int64`` connectivity.
 """
@@ -29,13 +29,13 @@ def edges_from_cells(cells: np.ndarray) -> np.ndarray:
 
 
 def min_edge_length(nodes: np.ndarray, cells: np.ndarray) -> float:
-    """Shortest edge of the mesh (the length scale for automatic sub-stepping, SPEC §1)."""
+    """Shortest edge of the mesh (the length scale for automatic sub-stepping, docs/spec.md §1)."""
     e = edges_from_cells(cells)
     return float(np.linalg.norm(nodes[e[:, 1]] - nodes[e[:, 0]], axis=1).min())
 
 
 def trapezoid_plate(top_width: float, top_offset: float, n: int = 9, height: float = 2.0) -> np.ndarray:
-    """Node positions ``[n*n, 2]`` of the trapezoid plate (SPEC §1, Deformable Plate).
+    """Node positions ``[n*n, 2]`` of the trapezoid plate (docs/spec.md §1, Deformable Plate).
 
     The bottom row spans ``x ∈ [-1, 1]`` at ``y = -1``; the top row spans
     ``[top_offset - top_width/2, top_offset + top_width/2]`` at ``y = -1 + height``; rows in between

@@ -1,4 +1,4 @@
-"""Matrix-free products with the step matrix (SPEC §1 solver facts): the rotated stiffness and lazy matrices.
+"""Matrix-free products with the step matrix (docs/spec.md §1 solver facts): the rotated stiffness and lazy matrices.
 
 The implicit step's matrix ``A = M + h D + h² K`` changes every sub-step, but the linear solver
 (``solver.StepSolver``) needs it assembled only when it refactorises its preconditioner (a few times per

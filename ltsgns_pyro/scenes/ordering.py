@@ -1,4 +1,4 @@
-"""Fill-reducing ordering of the step matrix by geometric nested dissection (SPEC §1 solver facts).
+"""Fill-reducing ordering of the step matrix by geometric nested dissection (docs/spec.md §1 solver facts).
 
 SuperLU's minimum-degree orderings work on single DOFs and know nothing of the mesh. On the tissue slab
 (a 19 × 19 node grid, five node layers) a nested dissection of the *node* graph by coordinate planes fills

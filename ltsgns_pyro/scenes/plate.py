@@ -1,6 +1,6 @@
-"""Deformable Plate task: seeded random trapezoid plates pushed by a disk (SPEC §1).
+"""Deformable Plate task: seeded random trapezoid plates pushed by a disk (docs/spec.md §1).
 
-Design (documented choices where SPEC §1 leaves room):
+Design (documented choices where docs/spec.md §1 leaves room):
 
 * Plate: 9×9 node grid, bottom row fixed on ``y = −1``, ``x ∈ [−1, 1]``; height 2 (top at ``y = 1``).
   Nine shapes = 3 top widths ``{0.8, 1.2, 1.6}`` × 3 top offsets ``{−0.4, 0, 0.4}``.
@@ -41,7 +41,7 @@ N_GRID = 9
 
 def draw_poisson(u: float, nu: str | float) -> float:
     """Map a uniform draw ``u ∈ [0, 1)`` to ν: ``"discrete"`` → {−0.9, 0, 0.49}, ``"uniform"`` → U[−0.9, 0.49],
-    a float → that value (SPEC §1)."""
+    a float → that value (docs/spec.md §1)."""
     if isinstance(nu, str):
         if nu == "discrete":
             return float(NU_DISCRETE[min(int(u * 3), 2)])
@@ -52,7 +52,7 @@ def draw_poisson(u: float, nu: str | float) -> float:
 
 
 def build_plate_scene(seed: int, nu: str | float = "discrete", substeps: int | None = None) -> tuple[Scene, dict]:
-    """The plate :class:`Scene` for ``seed`` and its scalar parameters (SPEC §1, Deformable Plate)."""
+    """The plate :class:`Scene` for ``seed`` and its scalar parameters (docs/spec.md §1, Deformable Plate)."""
     rng = np.random.default_rng(seed)
     shape_id = int(rng.integers(9))
     u_nu = float(rng.random())
@@ -104,7 +104,7 @@ def generate_plate(seed: int, nu: str | float = "discrete", substeps: int | None
                   num_steps: int = PLATE_STEPS) -> Trajectory:
     """Simulate one Deformable Plate trajectory (50 steps after the initial state), deterministic in seed.
 
-    ``substeps`` overrides the sub-steps per frame (default: 2, chosen by accuracy, SPEC §1); ``num_steps``
+    ``substeps`` overrides the sub-steps per frame (default: 2, chosen by accuracy, docs/spec.md §1); ``num_steps``
     shortens the recording (refinement studies).
     """
 

@@ -1,4 +1,4 @@
-"""Corotational quadratic (P2, 10-node) tetrahedra with a mean-dilatation volumetric term (SPEC §1, tissue).
+"""Corotational quadratic (P2, 10-node) tetrahedra with a mean-dilatation volumetric term (docs/spec.md §1, tissue).
 
 Linear tetrahedra lock in bending (a one- or few-element-thick flap is several times too stiff) and, as
 ν → 0.5, also volumetrically. This element removes both:

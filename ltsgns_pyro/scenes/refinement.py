@@ -1,4 +1,4 @@
-"""Time-refinement and contact measurements of the ground truth (SPEC §1; used by tests and benchmarks).
+"""Time-refinement and contact measurements of the ground truth (docs/spec.md §1; used by tests and benchmarks).
 
 ``refinement_error`` compares a trajectory with the same seed simulated with ``factor``× more sub-steps:
 the RMS over frames and nodes of the position difference, relative to the largest displacement of the

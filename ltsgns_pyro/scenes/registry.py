@@ -1,4 +1,4 @@
-"""Effect registry: scenes name their effects, the simulator looks them up here (SPEC §1)."""
+"""Effect registry: scenes name their effects, the simulator looks them up here (docs/spec.md §1)."""
 
 from __future__ import annotations
 

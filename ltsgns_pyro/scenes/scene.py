@@ -1,4 +1,4 @@
-"""A scene is data: geometry, material, boundary sets and the effects it declares (SPEC §1)."""
+"""A scene is data: geometry, material, boundary sets and the effects it declares (docs/spec.md §1)."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ class EffectSpec:
 
 @dataclass
 class Scene:
-    """Everything the simulator needs, as plain data (SPEC §1).
+    """Everything the simulator needs, as plain data (docs/spec.md §1).
 
     Attributes:
         nodes: ``[N, d]`` rest positions (``d = 2``: plane-stress triangles, ``d = 3``: tetrahedra).
@@ -52,7 +52,7 @@ class Scene:
     name: str = "scene"
 
     def __post_init__(self) -> None:
-        """Reject bad scalar input with a message naming the field (SPEC §1, bad input)."""
+        """Reject bad scalar input with a message naming the field (docs/spec.md §1, bad input)."""
         for name in ("youngs_modulus", "density", "dt"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float, np.floating, np.integer)) and np.isfinite(val) and val > 0):

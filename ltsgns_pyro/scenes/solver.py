@@ -1,4 +1,4 @@
-"""Linear solves of the implicit step (SPEC §1 solver facts): a reused factorisation as a CG preconditioner.
+"""Linear solves of the implicit step (docs/spec.md §1 solver facts): a reused factorisation as a CG preconditioner.
 
 The system matrix ``A = M + h D + h² K`` changes slowly between sub-steps (only the element rotations
 move), so a factorisation stays an excellent preconditioner for many sub-steps. :class:`StepSolver`
@@ -45,7 +45,7 @@ FACTOR_COST = 10
 
 
 def factorize(a: sp.csc_matrix, ordering: str = "MMD_AT_PLUS_A"):
-    """SuperLU factorisation of an SPD matrix with symmetric pivoting (SPEC §1 solver facts)."""
+    """SuperLU factorisation of an SPD matrix with symmetric pivoting (docs/spec.md §1 solver facts)."""
     return splu(a, permc_spec=ordering, diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 

@@ -1,4 +1,4 @@
-"""The shared linear-system bookkeeping of the simulator (SPEC §1): sparsity pattern and system context.
+"""The shared linear-system bookkeeping of the simulator (docs/spec.md §1): sparsity pattern and system context.
 
 :class:`Pattern` is the fixed CSR pattern of all element blocks and nodal diagonal blocks, built once per
 scene; :class:`SystemContext` carries the per-scene quantities effects read and write (mass, this

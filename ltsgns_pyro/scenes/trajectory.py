@@ -1,8 +1,8 @@
-"""The simulator's output: one recorded trajectory of a scene (SPEC §1–2).
+"""The simulator's output: one recorded trajectory of a scene (docs/spec.md §1–2).
 
 This is the contract between the ground-truth simulator (``ltsgns_pyro.scenes``) and everything above it
 (HDF5 storage, graphs, tasks). Arrays are numpy; positions are in world units (normalisation to
-[-1, 1] is applied per task by the data layer, SPEC §2).
+[-1, 1] is applied per task by the data layer, docs/spec.md §2).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Meta-training (SPEC §7): run configs and presets, the θ step, checkpoints, the training loop; baseline runs
+"""Meta-training (docs/spec.md §7): run configs and presets, the θ step, checkpoints, the training loop; baseline runs
 (``train_baseline_run``, ``ltsgns train --method mgn|mgn-m|mgn-mp``)."""
 
 import inspect

@@ -1,4 +1,5 @@
-"""``ltsgns train --method mgn|mgn-m|mgn-mp`` (SPEC §7): a baseline run folder with the rules of the LTS-GNS runs.
+"""``ltsgns train --method mgn|mgn-m|mgn-mp`` (docs/spec.md §7): a baseline run folder with the rules of the LTS-GNS
+runs.
 
 A run folder ``RUN`` holds ``checkpoint.pt`` (atomic, :func:`ltsgns_pyro.baselines.train_baseline`),
 ``config.toml`` (the resolved config, readable by :func:`ltsgns_pyro.baselines.load_baseline_config`) and

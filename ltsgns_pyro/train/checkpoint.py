@@ -1,4 +1,4 @@
-"""Checkpoints (SPEC §7): θ, optimiser state, the whole guide table with step sizes, RNG states, epoch/step,
+"""Checkpoints (docs/spec.md §7): θ, optimiser state, the whole guide table with step sizes, RNG states, epoch/step,
 config and data fingerprint, written atomically (temporary file, fsync, rename).
 
 :func:`check_compatible` refuses a checkpoint made with another config or data set, naming the field.

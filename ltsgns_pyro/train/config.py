@@ -1,4 +1,4 @@
-"""Run configuration: frozen typed dataclasses, TOML files and named presets (SPEC §7, paper appendix table).
+"""Run configuration: frozen typed dataclasses, TOML files and named presets (docs/spec.md §7, paper appendix table).
 
 A run config has four sections, each a frozen dataclass; a TOML file has the same tables::
 
@@ -39,7 +39,7 @@ def _check(cls_name: str, checks: dict[str, bool]) -> None:
 
 @dataclass(frozen=True)
 class DataConfig:
-    """What tasks are made from the data (SPEC §2).
+    """What tasks are made from the data (docs/spec.md §2).
 
     Attributes:
         task: ``"plate"`` or ``"tissue"`` (files ``DIR/{task}_{split}.h5``).
@@ -82,7 +82,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """The meta-training loop (SPEC §7, paper §4.2).
+    """The meta-training loop (docs/spec.md §7, paper §4.2).
 
     Attributes:
         epochs: number of epochs.
@@ -93,7 +93,7 @@ class TrainConfig:
         z_samples: samples z ~ q (detached) per task in the θ loss (paper 32).
         semtrux_variant: SEMTRUX variant for the training tasks (reference: SEMTRUX_FIXED, ε = 0.01).
         semtrux_iters: SEMTRUX iterations per θ step (reference 1).
-        samples_per_component: SEMTRUX samples per component (SPEC: 20–40).
+        samples_per_component: SEMTRUX samples per component (docs/spec.md §6: 20–40).
         num_components: K, mixture components per task (paper 3).
         kl_bound: the (initial) KL trust-region bound ε (paper 0.01).
         theta_step: ``"manual"`` (encoder shared with SEMTRUX) or ``"svi"`` (Pyro ``Trace_ELBO`` loss on a
@@ -160,7 +160,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Test-time inference and metrics (SPEC §7).
+    """Test-time inference and metrics (docs/spec.md §7).
 
     Attributes:
         iters: SEMTRUX iterations from fresh prior mixtures (reference 100–200).
@@ -317,8 +317,8 @@ def _paper(task: str) -> RunConfig:
 def _cpu(task: str) -> RunConfig:
     """Sized for a 2-core laptop: a smaller MPN, few anchors per trajectory (so that every training task's
     posterior is updated often), 3 adaptive SEMTRUX iterations per θ step instead of 1 fixed-ε one; the decoder's
-    initial weight/goal outputs × 0.01 (untrained predictions near the anchor state, not ~200× "nothing moves").
-    Its length is the wall-time budget every ``*-cpu`` method gets (issue 11: 30 min plate, 60 min tissue of θ-step
+    initial weight/goal outputs × 0.01 (untrained predictions near the anchor state, not displacements of order one).
+    Its length is the wall-time budget every ``*-cpu`` method gets (30 min plate, 60 min tissue of θ-step
     time; ``epochs`` is only an upper bound)."""
     plate = task == "plate"
     return RunConfig(

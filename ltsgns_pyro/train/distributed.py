@@ -1,4 +1,4 @@
-r"""Data-parallel meta-training with ``torch.distributed`` (SPEC §7, issue 13).
+r"""Data-parallel meta-training with ``torch.distributed`` (docs/spec.md §7).
 
 Launched by ``torchrun --nproc_per_node N -m ltsgns_pyro.train ...`` (or ``ltsgns train`` under torchrun):
 :func:`setup` finds torchrun's environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``) and joins

@@ -1,4 +1,4 @@
-"""The meta-training loop (SPEC §7): epochs of θ steps, metrics, validation, checkpoints, resume.
+"""The meta-training loop (docs/spec.md §7): epochs of θ steps, metrics, validation, checkpoints, resume.
 
 Output folder ``RUN``:
 
@@ -15,7 +15,7 @@ Determinism: every draw is keyed by (seed, epoch) (batches, context sets), (seed
 checkpoint repeats exactly the same computation and ends bit-identical to an uninterrupted run (same torch
 thread count; CPU kernels are deterministic).
 
-Wall-time budget (``train.max_wall_s``, the equal-budget comparison of issue 11): the θ-step time is summed
+Wall-time budget (``train.max_wall_s``, the equal-budget comparison of the experiment grids): the θ-step time is summed
 into the checkpoint, and training stops after the step that exhausts it (then validates once and checkpoints).
 Where a budget ends a run depends on the machine's speed, so only the steps are reproducible, not their
 number; a finished budget run resumed does nothing more.

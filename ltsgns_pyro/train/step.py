@@ -1,4 +1,4 @@
-r"""One meta-training step (SPEC §7, paper §4.2): SEMTRUX on the batch's posteriors, then Adam on θ.
+r"""One meta-training step (docs/spec.md §7, paper §4.2): SEMTRUX on the batch's posteriors, then Adam on θ.
 
 1. **E-like step**: ``semtrux_iters`` SEMTRUX iterations on the batch's rows of the guide table (all training
    auxiliary tasks), through the model's fast target with :math:`\sigma_{infer}` (0.01).

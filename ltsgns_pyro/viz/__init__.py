@@ -1,1 +1,1 @@
-"""Pictures and meshio exports of trajectories, ground truth or predicted (SPEC §2)."""
+"""Pictures and meshio exports of trajectories, ground truth or predicted (docs/spec.md §2)."""

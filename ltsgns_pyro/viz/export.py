@@ -1,4 +1,4 @@
-"""Export trajectories (ground truth or prediction) as meshio time series that ParaView opens (SPEC §2).
+"""Export trajectories (ground truth or prediction) as meshio time series that ParaView opens (docs/spec.md §2).
 
 XDMF time series (``.xdmf`` + ``.h5``): the reference mesh (frame 0) is written once; every frame carries
 ``displacement`` (relative to frame 0, padded to 3 components so ParaView's *Warp By Vector* applies) and

@@ -1,4 +1,4 @@
-"""The inference benchmark's protocol (issue 9): every problem has a tuning twin that shares no data with the
+"""The inference benchmark's protocol: every problem has a tuning twin that shares no data with the
 evaluation tasks, and the capped tuning grid picks what the full grid would pick."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The Newton η search equals the original bisection (SPEC §6): closed-form KL, derivative, same steps."""
+"""The Newton η search equals the original bisection (docs/spec.md §6): closed-form KL, derivative, same steps."""
 
 from __future__ import annotations
 

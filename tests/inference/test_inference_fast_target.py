@@ -1,4 +1,4 @@
-"""Cheaper target evaluation without changing the numbers (SPEC §6, issue 9 part 2): the toy models'
+"""Cheaper target evaluation without changing the numbers (docs/spec.md §6): the toy models'
 closed-form log-densities against the Pyro model path, validation skipped after the first call, the model-path
 target reused across ``update`` calls, and the counter-based sampler against a scalar reference."""
 

@@ -1,4 +1,4 @@
-"""GMMGuide state (SPEC §6): starting from given mixtures, and the per-row sample-reuse buffer."""
+"""GMMGuide state (docs/spec.md §6): starting from given mixtures, and the per-row sample-reuse buffer."""
 
 from __future__ import annotations
 

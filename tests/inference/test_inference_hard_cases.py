@@ -1,4 +1,4 @@
-"""SEMTRUX on the numerically hard cases, checked against the exact posterior (SPEC §6).
+"""SEMTRUX on the numerically hard cases, checked against the exact posterior (docs/spec.md §6).
 
 Moments are compared in the exact posterior's whitened coordinates (errors in posterior standard
 deviations), from the mixture's closed-form moments (no sampling noise)."""

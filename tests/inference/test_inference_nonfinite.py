@@ -1,4 +1,4 @@
-"""Targets with forbidden regions and NaN (SPEC §6): the nonfinite policy, errors that name the cause,
+"""Targets with forbidden regions and NaN (docs/spec.md §6): the nonfinite policy, errors that name the cause,
 GMMGradient staying finite and compare() recording failures."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""SEMTRUX on models with known posteriors, and the numerically hard cases (SPEC §6)."""
+"""SEMTRUX on models with known posteriors, and the numerically hard cases (docs/spec.md §6)."""
 
 from __future__ import annotations
 
