@@ -39,8 +39,8 @@ def _nearest(
     pred: torch.Tensor, cloud: torch.Tensor, mask: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Both-way nearest indices (``ltsgns_pyro.nearest``): the compiled exhaustive search on the CPU (one
-    path whatever the samples' spread: for concentrated samples it costs less than the candidate search on the
-    plate and ~1.1× it on the tissue, both well under the dense torch search); elsewhere the sample-mean
+    path whatever the samples' spread: for concentrated samples it costs about what the candidate search does,
+    far less than the dense torch search); elsewhere the sample-mean
     candidate search when ``pred`` is ``[S, *L, P1, D]`` with S > 1 samples sharing ``cloud [*L, P2, D]``, else
     the blocked dense search."""
     lead = cloud.shape[:-2]

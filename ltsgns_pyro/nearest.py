@@ -8,7 +8,7 @@ searches in coordinate order) in the prediction's dtype (a cloud of another dtyp
 identical results (``min``'s answer both ways, first index on ties):
 
 * on the CPU, :mod:`ltsgns_pyro.nearest_kernel`: one compiled pass per frame, both directions from the same
-  rows of distances (single-threaded; ~4× cheaper than the torch search on one core);
+  rows of distances (single-threaded; cheaper than the torch search on the CPU);
 * elsewhere (or ``backend="torch"``): one squared distance matrix per (sample, frame) in blocks of rows sized to
   stay in a core's cache, into buffers allocated once per call (a fresh multi-MiB block per row costs page
   faults that outweigh the arithmetic); the clouds are shared by all samples (never copied per sample) and the
@@ -157,7 +157,7 @@ def nearest_both_ways(
     """Nearest-neighbour indices of ``pred [..., P1, D]`` against ``cloud [..., P2, D]`` (leading dims broadcast).
 
     ``backend``: ``"compiled"`` (:mod:`ltsgns_pyro.nearest_kernel`, CPU float32/float64 only: one fused pass,
-    ~4× cheaper on one core), ``"torch"`` (blocked distance matrices, any device) or ``"auto"`` (compiled where
+    the cheaper one on the CPU), ``"torch"`` (blocked distance matrices, any device) or ``"auto"`` (compiled where
     it applies). Both give identical results.
 
     Args:

@@ -4,12 +4,13 @@ One pass over every (cloud point, predicted point) pair of a frame, nothing stor
 rows of squared distances ``d̃ = fl(Σ_k (c_k − p_k)²)`` from four points of one set to all points of the other
 (the longer axis inner), computed coordinate by coordinate in the working dtype (the arithmetic of
 ``(a − b).square().sum(-1)`` for D ≤ 4: summed in coordinate order, no fused multiply-add); each row's minimum
-comes from eight interleaved running minima (one running minimum is one long dependency chain; the lanes are unrolled by
-hand, a lane array is 1.6× slower) and its first index from a scan; the other direction's minima are updated
-from the same rows. Exactly ``min``'s answer both ways, first index on ties. A frame with a NaN/Inf coordinate
-takes a scalar loop with ``min``'s NaN propagation (a NaN distance is the minimum), so a NaN sample's Chamfer
-is NaN. Compiled with numba (``cache=True``: once per machine and dtype) because a torch search writes the
-whole distance matrix and reads it back for each arg-minimum, which costs ~4× this fused loop on the CPU.
+comes from eight interleaved running minima (one running minimum is one long dependency chain; the lanes are
+unrolled by hand, which compiles to faster code than a lane array) and its first index from a scan; the other
+direction's minima are updated from the same rows. Exactly ``min``'s answer both ways, first index on ties.
+A frame with a NaN/Inf coordinate takes a scalar loop with ``min``'s NaN propagation (a NaN distance is the
+minimum), so a NaN sample's Chamfer is NaN. Compiled with numba (``cache=True``: once per machine and dtype)
+because a torch search writes the whole distance matrix and reads it back for each arg-minimum, which costs
+several times this fused loop on the CPU.
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ class NodeDecoder(nn.Module):
     ``tau_range`` required (their one home is ``ModelConfig``: 0.3 + 3 sigmoid(o)).
     ``output_init_scale`` multiplies the initial output rows of the weights and the goal (not tau): with the
     auto-scaled basis (columns peak at 1) torch's default init predicts displacements of O(0.5) in normalised
-    coordinates, ~200× the plate's mean squared motion; a small scale starts near the anchor state.
+    coordinates, far more than the plate's motion; a small scale starts near the anchor state.
     ``z_dim = 0`` gives a z-free decoder (no latent input at all); then pass ``z=None``. (The MGN(MP) baseline
     is not this: it keeps the LTS-GNS network with its ``z_dim`` and feeds ``z ≡ 0``, ``baselines/mgn_mp.py``.)
 

@@ -1,12 +1,12 @@
 """The affine map ``y = x Wᵀ + b`` of every layer in ``ltsgns_pyro.nn`` (docs/spec.md §4), with a faster CPU kernel.
 
 PyTorch's CPU ``addmm`` goes to its BLAS (MKL), which on AMD processors runs its AVX2 code path even where
-the core has AVX-512: a ``[2028, 128] x [128, 128]`` product ran at 98 GFLOP/s on one Zen 5 core, against
-207 GFLOP/s through oneDNN's inner product (``torch.ops.mkldnn._linear_pointwise``), which picks its kernel
-from the instruction set and not the vendor. Both are float32 with float32 accumulation: the results agree to
+the core has AVX-512, while oneDNN's inner product (``torch.ops.mkldnn._linear_pointwise``) picks its kernel
+from the instruction set and not the vendor and runs the layers' products about twice as fast there
+(benchmarks/RESULTS.md). Both are float32 with float32 accumulation: the results agree to
 float32 rounding (bit-identical for the 128-wide products measured, a few ulp of the output's scale for
 wider ones), but not always bit for bit, so the choice is a switch (:func:`set_linear_backend`). ``"auto"``
-takes oneDNN on every CPU where PyTorch dispatches AVX-512 kernels (measured on AMD Zen 5 only; on Intel
+takes oneDNN on every CPU where PyTorch dispatches AVX-512 kernels (compared on AMD processors; on Intel
 CPUs MKL has AVX-512 kernels of its own and the two should be close).
 
 :func:`linear` uses oneDNN when all of these hold, else ``F.linear``:
@@ -14,7 +14,7 @@ CPUs MKL has AVX-512 kernels of its own and the two should be close).
 * backend ``"onednn"``, or ``"auto"`` on a CPU whose PyTorch capability is ``AVX512``;
 * ``x`` and ``W`` are float32 CPU tensors, autocast is off (it has its own lower-precision kernels), and no
   forward-mode AD or ``torch.func`` transform is active (the kernel has no forward derivative);
-* the product is big enough that oneDNN's fixed cost (≈ 12 µs per call) is paid back: the contraction
+* the product is big enough that oneDNN's fixed cost per call is paid back: the contraction
   has ``K ≥ 32`` and ``rows · K · N ≥ 2¹⁹`` (smaller ones — the z projections, the raw-feature
   embeddings — stay on BLAS, where they are faster).
 

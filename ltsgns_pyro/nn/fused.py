@@ -11,9 +11,9 @@
   (NaN and Inf still propagate as in IEEE arithmetic), so it agrees with ``r + LN(y)`` to float32 rounding,
   not bit for bit.
 
-Measured on one Zen 5 core for the tissue mesh (``[2028, 128]`` edge latents): 133 → 54 µs and 164 → 49 µs
-per call; over the 10 steps of the paper's processor ≈ 2.5 ms of an ≈ 19 ms learned trajectory. The passes
-are compiled with numba and taken outside autograd (prediction, evaluation) on float32 CPU tensors only;
+Each pass reads and writes its tensors once instead of materialising the intermediate results of the separate
+torch ops (docs/performance.md; measurements in benchmarks/RESULTS.md). The passes are compiled with numba
+and taken outside autograd (prediction, evaluation) on float32 CPU tensors only;
 everywhere else (autograd recording, other dtypes or devices, numba missing, :func:`set_fused_backend`
 ``"torch"``) the same functions run as the plain torch ops.
 """

@@ -201,7 +201,7 @@ class ProDMP(nn.Module):
         q = s.shape[-1]
         if s.dim() >= 2 and s.shape[-2] == 1 and weights.dim() >= 2:
             # tau shared over the DOF dim: one [D, W] @ [W, 2Q] product per node instead of D broadcast copies
-            # (this orientation, with the long axis last, runs 1.8x faster on the CPU than [2Q, W] @ [W, D])
+            # (this orientation, with the long axis last, runs faster on the CPU than [2Q, W] @ [W, D])
             rows = rows.view(*s.shape[:-2], 2 * q, num_basis)
             both = torch.matmul(weights, rows.transpose(-1, -2)).unflatten(-1, (q, 2))  # [..., D, Q, 2]
             start, slope = both.unbind(-1)  # (unbind: its backward is one stack, not two zero-filled copies)

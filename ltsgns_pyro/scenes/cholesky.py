@@ -4,11 +4,10 @@ The step matrix ``A = M + h D + h² K`` is SPD, so a Cholesky factor ``A = L L�
 needs. SuperLU (``solver.SymbolicReuse``) factorises it as a general ``L U``: twice the work, both triangles
 stored, and its ``U`` solve is column by column. CHOLMOD (SuiteSparse, through ``cvxopt``, whose wheels bundle
 it with OpenBLAS) does a supernodal ``L Lᵀ`` with dense BLAS-3 blocks and reuses one symbolic analysis (the
-elimination tree and supernodes for a given ordering) for every matrix on the pattern. On a tissue step
-matrix (5085 free DOFs, nested-dissection ordering of ``ordering.py``, 1.03 M entries in ``L``), CPU time
-of one factorisation 14.6 ms in float64 vs 43 ms for SuperLU in float32, a solve 0.71 vs 0.97 ms; and being
-float64 the fresh factor is exact, so CG needs fewer iterations after a refactorisation
-(``benchmarks/bench_scenes.py``).
+elimination tree and supernodes for a given ordering) for every matrix on the pattern. On the tissue step
+matrix (nested-dissection ordering of ``ordering.py``) it factorises and solves faster than SuperLU does in
+float32, and being float64 the fresh factor is exact, so CG needs fewer iterations after a refactorisation
+(``benchmarks/bench_scenes.py``; figures in benchmarks/RESULTS.md).
 """
 
 from __future__ import annotations

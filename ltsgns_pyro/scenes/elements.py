@@ -3,7 +3,7 @@
 :func:`shared_element_model` returns one model per (mesh, material) from a small cache: a simulator builds
 the same reference model three times (geometry checks, lumped mass, and elasticity when ``E = 1, ν = 0``),
 and every tissue trajectory of a data set has the same mesh, so a generation worker builds the P2 reference
-data (``K₀``, gradients, ~45 ms CPU each) once per material instead of three times per trajectory.
+data (``K₀``, gradients) once per material instead of three times per trajectory.
 """
 
 from __future__ import annotations

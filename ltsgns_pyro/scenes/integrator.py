@@ -34,13 +34,12 @@ from .solver import StepSolver
 from .system import Pattern, SystemContext
 
 MAX_CONTACT_ITERATIONS = 30
-# Degree of the polynomial extrapolation of Δv giving CG's initial guess. Measured on tissue seed 1
-# (100 frames, 206 solves): CG iterations 1562 with the preconditioner's guess, 1013 / 714 / 515 / 470
-# with degree 1 / 2 / 3 / 4; the solution is the same to the CG tolerance (max diff ~1e-12 of the motion).
+# Degree of the polynomial extrapolation of Δv giving CG's initial guess: each degree up to 4 cut the CG
+# iterations of a tissue trajectory further, with the same solution to the CG tolerance (benchmarks/RESULTS.md).
 WARM_START_ORDER = 4
 # Basis size of the Galerkin initial guess (solver.galerkin_guess): the best approximation of this sub-step's Δv
-# in the span of the last GALERKIN_BASIS sub-steps' Δv (8 products per solve; measured on tissue seeds 2 / 4:
-# ~450 / ~500 CG iterations and 11–12 / 14–15 factorisations against 733 / 685 and 17 / 21 with the extrapolation).
+# in the span of the last GALERKIN_BASIS sub-steps' Δv (one block product of that many vectors per solve; fewer CG
+# iterations and factorisations than the extrapolation on the hard tissue seeds, benchmarks/RESULTS.md).
 GALERKIN_BASIS = 8
 
 

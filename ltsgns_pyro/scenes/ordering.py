@@ -2,9 +2,8 @@
 
 SuperLU's minimum-degree orderings work on single DOFs and know nothing of the mesh. On the tissue slab
 (a 19 × 19 node grid, five node layers) a nested dissection of the *node* graph by coordinate planes fills
-less and, above all, gives SuperLU larger supernodes: its float32 factorisation of the tissue's free block
-takes about half the time (~50 vs 108 ms CPU, 1.97 M vs 2.10 M entries in ``L + U``) and a triangular solve
-pair ~15 % less (measured on a seed-2 matrix, ``benchmarks/bench_scenes.py``).
+less and, above all, gives the factorisation larger supernodes, so factorising and solving the tissue's free
+block cost less than with SuperLU's own ordering (``benchmarks/bench_scenes.py``).
 
 :func:`nested_dissection` splits a node set by the plane ``x_axis = c`` (axis of the largest extent, ``c``
 one of the node coordinates closest to the median) into the nodes below, on and above it; the nodes above

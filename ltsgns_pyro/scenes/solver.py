@@ -3,8 +3,8 @@
 The system matrix ``A = M + h D + h² K`` changes slowly between sub-steps (only the element rotations
 move), so a factorisation stays an excellent preconditioner for many sub-steps. :class:`StepSolver`
 keeps the last factorisation — CHOLMOD's float64 Cholesky factor in the nested-dissection order of the node
-graph when ``node_coords`` is set (``cholesky.py``, ``ordering.py``; 3× cheaper to factorise and 1.4× to apply
-than SuperLU's float32 LU), else SuperLU's (single precision, symmetric mode, ``MMD_AT_PLUS_A``) — and
+graph when ``node_coords`` is set (``cholesky.py``, ``ordering.py``; cheaper to factorise and to apply than
+SuperLU's float32 LU), else SuperLU's (single precision, symmetric mode, ``MMD_AT_PLUS_A``) — and
 solves with preconditioned conjugate gradients in double precision (``A`` is SPD) to ``rtol``, started from
 the Galerkin guess in the span of earlier solutions when given (:func:`galerkin_guess`); it refactorises
 when CG needs more than ``max_iter`` iterations, or when the step length changes. Small systems are solved
@@ -30,17 +30,15 @@ from .ordering import dof_order, nested_dissection, node_graph
 
 DIRECT_MAX_DOFS = 1500
 DENSE_MAX_DOFS = 400  # below this a dense Cholesky is faster than SuperLU (the plate: 144 free DOFs)
-# Refactorise once a solve needs more CG iterations than this (the count grows by ~1 per 10 sub-steps as the
-# body rotates away from the factorised state; measured in benchmarks/bench_scenes.py).
+# Refactorise once a solve needs more CG iterations than this (the count grows slowly as the body rotates away
+# from the factorised state; benchmarks/bench_scenes.py).
 REFACTOR_ITER = 8
 # ... and once the iterations lost to the preconditioner's drift pay for a new one (the "rent or buy" rule):
 # the excess of each solve's iterations over the fewest any solve needed since the factorisation, summed, reaches
-# FACTOR_COST, the cost of a factorisation in CG iterations. With CHOLMOD (cholesky.py) a factorisation is the
-# assembly (~8 ms CPU) and the numeric Cholesky (~15-20 ms), an iteration a solve (~0.8-1.7 ms) plus a product and
-# vector work (~1 ms): about 10. (SuperLU's float32 LU, 79 ms with its assembly, made it about 23.) The rule counts
-# iterations only, so it is deterministic. Tissue seeds 1, 2, 4 (ν = 0, −0.9, 0.49) together, CG iterations /
-# factorisations with a cost of 6 / 8 / 10 / 13 / 25: 917 / 55, 936 / 50, 985 / 44, 1048 / 39, 1200 / 29
-# (iterations + 10 × factorisations: 1467, 1436, 1425, 1438, 1490).
+# FACTOR_COST, the cost of a factorisation in CG iterations: with CHOLMOD (cholesky.py) a factorisation (assembly
+# plus numeric Cholesky) costs about as much as 10 iterations (a solve plus a product and vector work), and 10
+# gives the fewest iterations + 10 × factorisations over the tissue seeds of ν = 0, −0.9, 0.49 among the costs
+# tried (benchmarks/RESULTS.md). The rule counts iterations only, so it is deterministic.
 FACTOR_COST = 10
 
 
@@ -52,11 +50,10 @@ def factorize(a: sp.csc_matrix, ordering: str = "MMD_AT_PLUS_A"):
 class SymbolicReuse:
     """The fill-reducing ordering of the first factorisation on a sparsity pattern, reused for later ones.
 
-    SuperLU recomputes its ordering on every call (about 15 % of a factorisation of the tissue
-    matrix). The ordering depends only on the pattern, so later matrices on the same pattern are permuted by
-    a precomputed data index map (``B = A[q][:, q]``, ``q = argsort(perm_c)``) and factorised in ``NATURAL``
-    order: the same fill (2.1 M entries for the tissue), 0.40 s instead of 0.48 s at load 9 (one run each way
-    measured 0.20 vs 0.44 s, within the load noise). Solves permute in and out.
+    SuperLU recomputes its ordering on every call, a noticeable part of a factorisation of the tissue matrix.
+    The ordering depends only on the pattern, so later matrices on the same pattern are permuted by a
+    precomputed data index map (``B = A[q][:, q]``, ``q = argsort(perm_c)``) and factorised in ``NATURAL``
+    order, with the same fill. Solves permute in and out.
     """
 
     def __init__(self, a: sp.csc_matrix, lu=None, order: np.ndarray | None = None) -> None:
@@ -144,7 +141,7 @@ class StepSolver:
 
     def _factor(self, a: sp.csc_matrix | LazyMatrix, key: float, rot: np.ndarray | None = None):
         """Cache a factorisation of ``a`` as the preconditioner: CHOLMOD's float64 Cholesky factor where it
-        applies (:meth:`_factor_cholmod`), else SuperLU's single-precision LU (1.5× faster than float64; CG in
+        applies (:meth:`_factor_cholmod`), else SuperLU's single-precision LU (cheaper than float64; CG in
         float64 still converges to ``rtol``)."""
         m = assembled(a)
         if self._factor_cholmod(m):
