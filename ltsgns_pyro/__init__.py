@@ -5,7 +5,8 @@ The public API, one name per step of a user's work (README "Python in five steps
 * data: :func:`generate_dataset` (simulate the train/val/test splits), :class:`TrajectoryFile` (read one),
   :class:`TaskSet` (meta-learning tasks and batches of a split);
 * training: :func:`preset` (a named :class:`~ltsgns_pyro.train.RunConfig`), :func:`train`;
-* a trained run: :func:`load_run` (model, config and tasks in one call), :func:`infer_latent` (the fitted GMM
+* a trained run: :func:`pretrained` (the small plate model shipped with the package), :func:`load_run`
+  (model, config and tasks in one call), :func:`infer_latent` (the fitted GMM
   posterior over z of tasks from their context frames, the guide exposed), :func:`predict` (posterior-predictive
   trajectories with their spread), :func:`evaluate_run` (``ltsgns evaluate``: metrics, ``eval.csv``, figures).
 
@@ -35,6 +36,8 @@ _EXPORTS: dict[str, str | tuple[str, str]] = {
     "LoadedRun": "ltsgns_pyro.api",
     "LatentPosterior": "ltsgns_pyro.api",
     "PredictiveTrajectories": "ltsgns_pyro.api",
+    "pretrained": "ltsgns_pyro.api",
+    "Pretrained": "ltsgns_pyro.api",
     # configs
     "ModelConfig": "ltsgns_pyro.model",
     "DataConfig": "ltsgns_pyro.train.config",

@@ -1,5 +1,6 @@
-"""The user-facing calls that compose the layers below: load a trained run, infer a task's latent z from its
-context, predict trajectories with their spread (docs/training.md, docs/inference.md).
+"""The user-facing calls that compose the layers below: load a trained run (or the model shipped with the
+package), infer a task's latent z from its context, predict trajectories with their spread (docs/training.md,
+docs/inference.md).
 
 Each call is a thin composition of the functions the CLI uses, so what it returns is what ``ltsgns evaluate``
 computes: :func:`infer_latent` runs the same test-time SEMTRUX as :class:`~ltsgns_pyro.evaluate.LTSGNSPredictor`
@@ -9,6 +10,7 @@ posterior-predictive trajectories (z ~ q, the boundary condition of the prescrib
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Iterator
@@ -18,17 +20,25 @@ from pathlib import Path
 import torch
 
 from inference import GMMGuide
+from ltsgns_pyro.data.generate import generate_dataset
 from ltsgns_pyro.evaluate import LTSGNSPredictor
+from ltsgns_pyro.graph import GraphSpec
 from ltsgns_pyro.model import LTSGNS
 from ltsgns_pyro.seeding import Stream, stream_seed
 from ltsgns_pyro.tasks import TaskBatch, TaskSet, apply_prescribed
-from ltsgns_pyro.train.components import load_tasks
-from ltsgns_pyro.train.config import RunConfig
+from ltsgns_pyro.train.components import DTYPES, load_tasks
+from ltsgns_pyro.train.config import RunConfig, config_from_dict
 from ltsgns_pyro.train.evaluation import model_from_checkpoint
 from ltsgns_pyro.train.loop import load_run as load_checkpoint_and_config
-from ltsgns_pyro.train.loop import make_predictor
+from ltsgns_pyro.train.loop import make_predictor, validate
 
-__all__ = ["LatentPosterior", "LoadedRun", "PredictiveTrajectories", "infer_latent", "load_run", "predict"]
+__all__ = [
+    "LatentPosterior", "LoadedRun", "Pretrained", "PredictiveTrajectories", "infer_latent", "load_run", "predict",
+    "pretrained", "save_pretrained",
+]
+
+#: where the models shipped with the package live: ``pretrained/NAME/{model.pt, info.json}``
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 
 
 @dataclass
@@ -209,3 +219,91 @@ def predict(
     if used is None:
         used = torch.arange(draws.shape[-3])
     return PredictiveTrajectories(draws, draws.mean(0), draws.std(0), used)
+
+
+@dataclass
+class Pretrained:
+    """A model shipped with the package, with what is needed to reproduce its data.
+
+    Unpacks as ``model, config, info = pretrained("plate")``. ``info`` records the task, the data set's split
+    sizes and seed (``ltsgns generate TASK --sizes ... --seed ...`` regenerates it bit for bit), the training
+    seed and θ steps, and the validation rollout MSE the model reached (``val_rollout_mse`` at C =
+    ``val_context`` with ``val_iters`` test-time SEMTRUX iterations and seed ``val_seed``).
+    """
+
+    model: LTSGNS
+    config: RunConfig
+    info: dict
+    path: Path
+
+    def __iter__(self) -> Iterator[object]:
+        return iter((self.model, self.config, self.info))
+
+    def generate_data(self, out_dir: str | os.PathLike, workers: int = 1, progress: bool = False) -> Path:
+        """Regenerate the data set the model was trained on into ``out_dir`` (all three splits)."""
+        i = self.info
+        generate_dataset(i["task"], out_dir, sizes=tuple(i["sizes"]), seed=i["data_seed"], workers=workers,
+                         progress=progress)
+        return Path(out_dir)
+
+    def tasks(self, data_dir: str | os.PathLike, split: str = "test", context: str = "mesh",
+              max_trajectories: int = 0) -> TaskSet:
+        """The tasks of a split of ``data_dir`` in the model's dtype and anchors."""
+        return load_tasks(data_dir, self.config, split, context=context, max_trajectories=max_trajectories)
+
+    def validation_mse(self, data_dir: str | os.PathLike) -> float:
+        """The validation rollout MSE as training measured it (``train.loop.validate``) on ``data_dir``."""
+        cfg = self.config
+        val = load_tasks(data_dir, cfg, "val", context="mesh", max_trajectories=cfg.data.max_val_trajectories)
+        return validate(self.model, val, cfg, int(self.info["val_seed"]))
+
+
+def pretrained(name: str = "plate", device: str = "cpu") -> Pretrained:
+    """The model ``name`` shipped with the package (``ltsgns_pyro/pretrained/NAME/``), gradients off.
+
+    No data is needed to build it: its graph spec is the task family's (:meth:`GraphSpec.for_task`).
+    """
+    path = PRETRAINED_DIR / name
+    if not (path / "model.pt").is_file():
+        known = sorted(p.name for p in PRETRAINED_DIR.glob("*") if (p / "model.pt").is_file())
+        raise ValueError(f"pretrained: no model {name!r}; shipped: {known}")
+    return pretrained_from(path, device)
+
+
+def save_pretrained(
+    run_dir: str | os.PathLike, data_dir: str | os.PathLike, out_dir: str | os.PathLike, data_seed: int,
+    sizes: tuple[int, int, int], train_seed: int = 0, val_seed: int = 0,
+) -> dict:
+    """Write the best checkpoint of ``run_dir`` as a shipped model into ``out_dir`` (``model.pt``: parameters and
+    config only, no optimiser state or guide table; ``info.json``: data seed, sizes, validation MSE)."""
+    loaded = load_run(run_dir, data_dir, split="val")
+    cfg = loaded.config
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().clone() for k, v in loaded.model.state_dict().items()}
+    tmp = out / "model.pt.tmp"
+    torch.save({"model": state, "config": cfg.to_dict(), "step": loaded.step}, tmp)
+    os.replace(tmp, out / "model.pt")
+    shipped = pretrained_from(out)
+    info = {
+        "task": cfg.data.task, "sizes": list(sizes), "data_seed": int(data_seed), "train_seed": int(train_seed),
+        "step": loaded.step, "val_context": cfg.train.val_context, "val_iters": cfg.train.val_iters,
+        "val_seed": int(val_seed), "val_trajectories": cfg.data.max_val_trajectories,
+    }
+    shipped.info = info
+    info["val_rollout_mse"] = shipped.validation_mse(data_dir)
+    (out / "info.json").write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+def pretrained_from(path: str | os.PathLike, device: str = "cpu") -> Pretrained:
+    """A shipped-model folder anywhere (``model.pt``, optional ``info.json``), loaded like :func:`pretrained`."""
+    path = Path(path)
+    ck = torch.load(path / "model.pt", map_location=device, weights_only=True)
+    cfg = config_from_dict(ck["config"], str(path / "model.pt"))
+    info = json.loads((path / "info.json").read_text()) if (path / "info.json").is_file() else {}
+    model = LTSGNS(GraphSpec.for_task(cfg.data.task), cfg.model).to(device=device, dtype=DTYPES[cfg.data.dtype])
+    model.load_state_dict(ck["model"])
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return Pretrained(model, cfg, info, path)

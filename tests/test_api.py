@@ -107,3 +107,19 @@ def test_evaluate_run_is_public(run, tmp_path):
     ev = ltsgns_pyro.evaluate_run(out, data, contexts=(5,), iters=2, out_dir=tmp_path / "eval", progress=False)
     assert math.isfinite(ev.row("ltsgns", 5)["rollout_mse"]) and ev.row("nothing_moves", 5)["rollout_mse"] > 0
     assert (tmp_path / "eval" / "eval.csv").is_file()
+
+
+def test_the_shipped_plate_model_loads_and_reproduces_its_validation_mse(tmp_path):
+    shipped = ltsgns_pyro.pretrained("plate")
+    model, cfg, info = shipped
+    assert (shipped.path / "model.pt").stat().st_size <= 5 * 2**20
+    assert cfg.data.task == "plate" and not any(p.requires_grad for p in model.parameters())
+    data = shipped.generate_data(tmp_path / "data")  # the data set it was trained on, from its seed
+    mse = shipped.validation_mse(data)
+    assert math.isclose(mse, info["val_rollout_mse"], rel_tol=1e-3), (mse, info["val_rollout_mse"])
+    test = shipped.tasks(data, "test", max_trajectories=2)
+    post = ltsgns_pyro.infer_latent(model, next(test.test_batches(context_size=5)), cfg, iters=10)
+    pred = ltsgns_pyro.predict(post, num_samples=4)
+    assert pred.mean.shape == (2, 51, 81, 2) and bool(torch.isfinite(pred.draws).all())
+    with pytest.raises(ValueError, match="no model 'nope'"):
+        ltsgns_pyro.pretrained("nope")

@@ -124,6 +124,10 @@ def check_training(ns: dict, out: str, path: Path) -> None:
     assert (path / "runs/readme/last.pt").is_file() and (path / "runs/readme/eval/eval.csv").is_file()
 
 
+def check_shipped(ns: dict, out: str, path: Path) -> None:
+    assert out.strip() == "plate [48, 4, 16] 0" and not any(p.requires_grad for p in ns["model"].parameters())
+
+
 def check_baseline_training(ns: dict, out: str, path: Path) -> None:
     assert ns["pred"].shape == (1, 51, 81, 2) and (path / "runs/mgn_tiny/checkpoint.pt").is_file()
     assert all(math.isfinite(v) for v in eval(out.strip().splitlines()[-1]).values())  # noqa: S307
@@ -147,6 +151,7 @@ CHECKS: list[tuple[str, Callable[[dict, str, Path], None]]] = [
     ("def model(x, y)", check_regression),
     ("from inference import compare", check_compare),
     ("runs/readme", check_training),
+    ('lg.pretrained("plate")\nmodel', check_shipped),
     ("train_baseline(", check_baseline_training),
     ("MeshStepModel.for_task", check_mgn_step),
 ]
@@ -197,7 +202,7 @@ PENDING_PAGES = {"docs/interop.md", "docs/tasks.md"}
 def test_links_resolve_inside_the_repository():
     for page in _markdown_files():
         text = page.read_text()
-        assert "shared/SPEC" not in text and "docs/spec.md §" not in text, f"{page.name} points outside the repository"
+        assert "shared/SPEC" not in text and "SPEC" + " §" not in text, f"{page.name} points outside the repository"
         assert not re.search(r"\bissue \d+", text), f"{page.relative_to(ROOT)} cites an issue number"
         for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
             if "://" in target:

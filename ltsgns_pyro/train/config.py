@@ -337,17 +337,19 @@ def _cpu(task: str) -> RunConfig:
 
 
 def _tiny() -> RunConfig:
-    """The main job's model (``ltsgns run``): a few minutes on 2 cores."""
+    """The main job's model (``ltsgns run``): a few minutes on 2 cores. One SEMTRUX iteration per θ step at a higher
+    learning rate spends the job's time on more θ steps (SEMTRUX is most of a step's cost), validation runs three
+    times and evaluation runs 40 test-time iterations; the comparison of the variants is in benchmarks/RESULTS.md."""
     return RunConfig(
         model=ModelConfig(
             latent=32, num_blocks=2, repeats=1, decoder_hidden=32, num_basis=10, sigma=0.01, decoder_init_scale=0.01
         ),
         data=DataConfig(task="plate", num_anchors=3, batch_cost=20.0, max_val_trajectories=4),
         train=TrainConfig(
-            epochs=40, batches_per_epoch=40, lr=2e-3, samples_per_component=10, semtrux_variant="SEMTRUX",
-            semtrux_iters=3, kl_bound=0.05, validate_every=5, val_iters=30,
+            epochs=30, batches_per_epoch=40, lr=3e-3, samples_per_component=10, semtrux_variant="SEMTRUX",
+            semtrux_iters=1, kl_bound=0.05, validate_every=10, val_iters=30,
         ),
-        eval=EvalConfig(iters=60, samples_per_component=10, contexts=(1, 5, 10)),
+        eval=EvalConfig(iters=40, samples_per_component=10, contexts=(1, 5, 10)),
     )
 
 

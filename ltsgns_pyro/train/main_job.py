@@ -1,13 +1,15 @@
 """The main job (``ltsgns run``): simulate a small plate data set, train ``plate-tiny``, run test-time inference
 for C ∈ {1, 5, 10}, evaluate against "nothing moves", and write ``DIR/report.md`` with the figures.
 
-The last printed line is ``rollout_mse_c10=X nothing_moves_mse=Y ratio=R minutes=M``.
+The first printed line says how long the job is expected to take; the last is
+``rollout_mse_c10=X nothing_moves_mse=Y ratio=R minutes=M``.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,6 +20,9 @@ from ltsgns_pyro.train.loop import train
 
 MAIN_SIZES = (48, 4, 16)
 MAIN_CONTEXTS = (1, 5, 10)
+#: wall minutes of the default job on the reference machine (a 2-core 2.0 GHz Xeon, nothing else running);
+#: the measurement behind it is in benchmarks/RESULTS.md
+EXPECTED_MINUTES = 5.0
 
 
 def write_report(path: Path, result, cfg: RunConfig, minutes: float, figures: Path, sizes: tuple[int, ...]) -> None:
@@ -55,10 +60,14 @@ def main_job(
     sizes: tuple[int, int, int] = MAIN_SIZES,
     contexts: tuple[int, ...] = MAIN_CONTEXTS,
     progress: bool = True,
+    log: Callable[[str], None] = print,
 ) -> str:
-    """Run the main job into ``out_dir``; returns the summary line."""
+    """Run the main job into ``out_dir``; returns the summary line. ``log`` gets the expected time first."""
     t0 = time.perf_counter()
     out = Path(out_dir)
+    if cfg is None and tuple(sizes) == MAIN_SIZES:
+        log(f"ltsgns run: expected to take about {EXPECTED_MINUTES:.0f} min on a 2-core 2.0 GHz CPU with nothing "
+            "else running (longer when other processes share the cores)")
     cfg = cfg or preset("plate-tiny")
     cfg = replace(cfg, eval=replace(cfg.eval, contexts=tuple(contexts)))
     data = out / "data"
