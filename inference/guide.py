@@ -57,6 +57,7 @@ from torch import Tensor
 from .gmm import GMM, GMMTable, log_prob, mixture_moments, sample
 from .rng import task_normal
 from .semtrux import IterationInfo, SampleBuffer, SampleHistory, SemtruxConfig, SemtruxState, run_semtrux
+from .semtrux.stopping import StoppingRule
 from .target import (
     CallableTarget,
     PyroModelTarget,
@@ -78,6 +79,11 @@ class UpdateResult:
 
     infos: list[IterationInfo]
     num_evals: int
+
+    @property
+    def num_iters(self) -> int:
+        """Iterations run (fewer than asked when a stopping rule ended the call)."""
+        return len(self.infos)
 
     @property
     def accept_rate(self) -> float:
@@ -309,9 +315,11 @@ class GMMGuide(PyroModule):
         num_iters: int = 1,
         task_ids: Tensor | None = None,
         target: TargetDensity | Callable[[Tensor], Tensor] | None = None,
+        stopping: StoppingRule | None = None,
         **kwargs: Any,
     ) -> UpdateResult:
-        """Run ``num_iters`` SEMTRUX iterations on the rows ``task_ids`` and write them back.
+        """Run ``num_iters`` SEMTRUX iterations (at most, with a stopping rule) on the rows ``task_ids`` and
+        write them back.
 
         Args:
             *args, **kwargs: the model's arguments for this batch (ignored when ``target`` is given).
@@ -319,11 +327,15 @@ class GMMGuide(PyroModule):
             task_ids: ``LongTensor [B]`` rows of the table, in the order of the model's task plate (default:
                 the model's plate subsample when the model is given, all rows with ``target``).
             target: instead of the model, a :class:`TargetDensity` or ``fn(z [S, B, d]) -> log p̃ [S, B]``.
+            stopping: a :class:`~inference.semtrux.stopping.StoppingRule` ending the call early (default:
+                ``config.stop_rule``; "none" runs all ``num_iters``); ``len(result.infos)`` iterations ran.
 
         With ``reuse_iterations > 0`` the samples of the last iterations are kept per task row in the
         guide's state (and ``state_dict``), so ``update(num_iters=1)`` in a loop equals one
         ``update(num_iters=n)`` call; call :meth:`clear_sample_history` when the target changed.
-        Non-finite target values follow ``config.nonfinite`` (counts per task in ``UpdateResult.infos``).
+        Non-finite target values follow ``config.nonfinite`` (counts per task in ``UpdateResult.infos``); the
+        memory of forbidden samples of ``"penalize"`` (``config.penalty_memory``) lives within one call, so on a
+        target with forbidden regions a loop of short calls differs from one long call.
         """
         self._sync_table()
         if target is None:
@@ -350,7 +362,8 @@ class GMMGuide(PyroModule):
         if reuse > 0:
             history = SampleHistory(*(getattr(self, "history_" + n)[ids].clone() for n in SampleHistory.FIELDS))
         buffer = SampleBuffer(reuse, history)
-        gmm, state, infos = run_semtrux(gmm, state, target, self.config, num_iters, int(self.seed), ids, buffer)
+        gmm, state, infos = run_semtrux(gmm, state, target, self.config, num_iters, int(self.seed), ids, buffer,
+                                        stopping)
         if reuse > 0 and buffer.history is not None:
             for n in SampleHistory.FIELDS:
                 getattr(self, "history_" + n)[ids] = getattr(buffer.history, n)
@@ -359,6 +372,40 @@ class GMMGuide(PyroModule):
         self.last_reward[ids] = state.last_reward
         self.step[ids] = state.step
         return UpdateResult(infos, target.num_evals - evals0)
+
+    def update_from_starts(
+        self,
+        candidates: list[GMM],
+        target: TargetDensity | Callable[[Tensor], Tensor],
+        task_ids: Tensor,
+        num_iters: int,
+        probe_iters: int = 10,
+        stopping: StoppingRule | None = None,
+    ) -> tuple[UpdateResult, Tensor]:
+        """Fresh SEMTRUX runs of the rows ``task_ids`` from the best of several starts, written back.
+
+        ``candidates``: mixtures ``[B, K, d]`` to start from, the fall-back first (e.g. ``self.gmm(ids)``
+        after :meth:`reset_from_prior`, then a library start, :mod:`inference.warm_start`); each task runs
+        them side by side for ``probe_iters`` iterations and continues the one with the highest ELBO
+        estimate (:func:`~inference.warm_start.run_from_starts`). The rows' SEMTRUX state starts fresh and
+        their sample-reuse buffer is cleared. Returns the result (diagnostics of the chosen runs) and the
+        choice ``[B]`` (index into ``candidates``).
+        """
+        from .warm_start import run_from_starts  # warm_start builds on this module's SEMTRUX pieces
+
+        self._sync_table()
+        if not isinstance(target, TargetDensity):
+            target = CallableTarget(target)
+        ids = self._ids(task_ids)
+        evals0 = target.num_evals
+        gmm, state, infos, choice = run_from_starts(candidates, target, self.config, num_iters, int(self.seed), ids,
+                                                    probe_iters, stopping=stopping)
+        self.clear_sample_history(ids)
+        self._table.scatter(ids, gmm)
+        self.stepsize[ids] = state.stepsize
+        self.last_reward[ids] = state.last_reward
+        self.step[ids] = state.step
+        return UpdateResult(infos, target.num_evals - evals0), choice
 
     def _pyro_target(self, args: tuple, kwargs: dict, info: SiteInfo) -> PyroModelTarget:
         """The model-path target for these arguments; the previous call's is reused when the arguments are the

@@ -199,7 +199,8 @@ def predict(
 
     One encoder pass per batch, one decoder + ProDMP pass for all draws; the prescribed nodes follow their
     recorded path (``apply_prescribed``). ``steps``: absolute frames (default the batch's ``target_steps``).
-    With ``observation_noise`` the draws include the likelihood noise σ, as the evaluation's calibration does.
+    With ``observation_noise`` the draws are the full predictive ŷ(z) + σ·ε (σ the posterior's likelihood σ);
+    without, the latent predictive ŷ(z), the evaluation's ``Prediction.draws``.
     """
     model, batch = posterior.model, posterior.batch
     seed = posterior.seed if seed is None else seed

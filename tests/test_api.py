@@ -93,7 +93,10 @@ def test_infer_latent_is_the_evaluations_inference_and_predict_its_draws(run):
     lo, hi = pred.interval(0.9)
     assert bool((lo <= pred.mean + 1e-6).all() and (pred.mean <= hi + 1e-6).all())  # float32 rounding
     assert isinstance(ref, LTSGNSPredictor)
-    torch.testing.assert_close(ref(batch.without_truth(), 2).draws, pred.draws, rtol=0, atol=0)  # the eval's draws
+    latent = ltsgns_pyro.predict(post, num_samples=cfg.eval.calibration_samples, observation_noise=False)
+    torch.testing.assert_close(ref(batch.without_truth(), 2).draws, latent.draws, rtol=0, atol=0)  # the eval's draws
+    noise = (pred.draws - latent.draws)[:, ~fixed]
+    assert float(noise.std()) == pytest.approx(0.01, rel=0.05) and float(noise.abs().max()) > 0  # σ·ε, σ = 0.01
     mse = float((pred.mean - batch.target_pos).square().mean())
     still = float((batch.anchor_pos[:, None] - batch.target_pos).square().mean())
     assert math.isfinite(mse) and mse < 10 * still  # a barely trained model stays near the anchor state

@@ -36,7 +36,7 @@ MICRO = RunConfig(
         epochs=3, batches_per_epoch=3, lr=1e-3, z_samples=4, samples_per_component=4, validate_every=1, val_iters=2,
         checkpoint_every_steps=1,
     ),
-    eval=EvalConfig(iters=2, samples_per_component=4, contexts=(1, 3), samples=2, calibration_samples=4),
+    eval=EvalConfig(iters=2, samples_per_component=4, contexts=(1, 3), samples=2, calibration_samples=19),
 )
 
 
@@ -322,3 +322,21 @@ def test_reduced_main_job(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "| nothing_moves | 3 |" in report and "| ltsgns | 1 |" in report
     assert "mse_vs_context.png" in report and (tmp_path / "eval" / "mse_vs_context.png").exists()
+
+
+def test_a_step_budget_stops_mid_epoch_and_grows_on_resume_to_the_same_run(data_dir, tmp_path):
+    cfg = replace(MICRO, train=replace(MICRO.train, epochs=100, validate_every=0, checkpoint_every_steps=0))
+    ref = train(replace(cfg, train=replace(cfg.train, max_steps=7)), data_dir, tmp_path / "ref", progress=False,
+                log=lambda s: None)
+    assert ref.steps == 7 and ref.budget_stop and ref.epochs == 2  # 3 steps per epoch: stopped inside epoch 2
+    assert not (tmp_path / "ref" / "best.pt").exists()  # validate_every = 0: no validation at the stop
+    train(replace(cfg, train=replace(cfg.train, max_steps=4)), data_dir, tmp_path / "run", progress=False,
+          log=lambda s: None)
+    other_eval = replace(cfg.eval, iters=cfg.eval.iters + 1, calibration_samples=199)  # test-time settings only
+    again = train(replace(cfg, train=replace(cfg.train, max_steps=4), eval=other_eval), data_dir, tmp_path / "run",
+                  resume=True, progress=False, log=lambda s: None)
+    assert again.steps == 4  # a finished step budget resumed does nothing more, whatever the eval section says
+    res = train(replace(cfg, train=replace(cfg.train, max_steps=7)), data_dir, tmp_path / "run", resume=True,
+                progress=False, log=lambda s: None)
+    assert res.steps == 7
+    _same(load_checkpoint(tmp_path / "ref" / "last.pt"), load_checkpoint(tmp_path / "run" / "last.pt"))
