@@ -37,7 +37,7 @@ def sliced_wasserstein(x: Tensor, y: Tensor, num_projections: int = 64, seed: in
     g = torch.Generator().manual_seed(seed)
     dirs = torch.randn(num_projections, x.shape[-1], dtype=torch.float64, generator=g)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True)
-    # sorted projections [B, P, n]; numpy's sort along a contiguous last axis is ~8x faster than torch.sort
+    # sorted projections [B, P, n]; numpy's sort along a contiguous last axis is much faster than torch.sort on the CPU
     # on CPU here (no gradient is needed)
     px = np.sort(torch.einsum("nbd,pd->bpn", x, dirs).detach().cpu().numpy(), axis=-1)
     py = np.sort(torch.einsum("nbd,pd->bpn", y, dirs).detach().cpu().numpy(), axis=-1)

@@ -94,7 +94,7 @@ def _polar_3d(F: np.ndarray, iterations: int = 30, tol: float = 1e-13) -> np.nda
     Requires ``det F > 0`` (the integrator rejects any state violating it); converges quadratically: the
     error after an update of size ``δ`` is about ``δ²/2``, so the loop stops once ``δ² < tol`` (one update
     fewer than testing ``δ < tol``). The 9 entries are held as ``[9, Ne]`` rows, so every operation is one
-    vectorised pass over the elements (3× faster than per-element cross products).
+    vectorised pass over the elements (faster than per-element cross products).
     """
     n = F.shape[0]
     r = np.ascontiguousarray(F.reshape(n, 9).T)

@@ -186,7 +186,7 @@ class CorotationalP2:
         if R is None:
             return self.k0.copy()
         ne = self.k0.shape[0]
-        # two batched 3×3 products on contiguous views (4× faster than einsum with its transposed copies):
+        # two batched 3×3 products on contiguous views (faster than einsum with its transposed copies):
         # rows: k[e, (a,i), :] = Σ_j R_ij K₀[e, (a,j), :]; columns: k[e, :, (b,l)] = Σ_k k[e, :, (b,k)] R_lk
         k = np.matmul(R[:, None], self.k0.reshape(ne, 10, 3, 30))
         k = np.matmul(k.reshape(ne, 300, 3), np.swapaxes(R, 1, 2))
@@ -196,7 +196,7 @@ class CorotationalP2:
         """The tangents ``R K₀ Rᵀ`` of :meth:`stiffness_blocks` as ``[Ne, 9, 100]`` in ``((i,l), (a,b))`` order.
 
         ``K[(a,i),(b,l)] = Σ_jk (R_ij R_lk) K₀[(a,j),(b,k)]``: one batched ``9×9 · 9×100`` product with the
-        Kronecker factor ``R ⊗ R`` (3× faster than two 3×3 passes); the integrator scatters it with a
+        Kronecker factor ``R ⊗ R`` (cheaper than two 3×3 passes); the integrator scatters it with a
         matching index map (``effects.Elasticity``).
         """
         ne = self.k0.shape[0]
