@@ -1,4 +1,4 @@
-"""Exact nearest neighbours between predicted surface points and point clouds, both ways (SPEC §5, Chamfer).
+"""Exact nearest neighbours between predicted surface points and point clouds, both ways (docs/spec.md §5, Chamfer).
 
 The Chamfer term needs, for every sample of z and every context frame, the nearest cloud point of each
 predicted surface point and the nearest predicted point of each cloud point, by the squared distances
@@ -8,7 +8,7 @@ searches in coordinate order) in the prediction's dtype (a cloud of another dtyp
 identical results (``min``'s answer both ways, first index on ties):
 
 * on the CPU, :mod:`ltsgns_pyro.nearest_kernel`: one compiled pass per frame, both directions from the same
-  rows of distances (single-threaded; ~4× cheaper than the torch search on one core);
+  rows of distances (single-threaded; cheaper than the torch search on the CPU);
 * elsewhere (or ``backend="torch"``): one squared distance matrix per (sample, frame) in blocks of rows sized to
   stay in a core's cache, into buffers allocated once per call (a fresh multi-MiB block per row costs page
   faults that outweigh the arithmetic); the clouds are shared by all samples (never copied per sample) and the
@@ -113,7 +113,7 @@ def chamfer_terms(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """From :func:`nearest_both_ways`'s indices, without gradient: ``v = pred − cloud[idx_pc]`` ``[*lead, P1, D]``,
     and per predicted point the count ``n [*lead, P1]`` of real cloud points whose nearest it is and
-    ``U = Σ (c_q − p_j)`` over them ``[*lead, P1, D]`` (the Chamfer's value and gradient terms, SPEC §5).
+    ``U = Σ (c_q − p_j)`` over them ``[*lead, P1, D]`` (the Chamfer's value and gradient terms, docs/spec.md §5).
     Compiled (one pass); only where :func:`compiled_applies`."""
     kernel = _compiled_terms()
     if kernel is None or not compiled_applies(pred):
@@ -157,7 +157,7 @@ def nearest_both_ways(
     """Nearest-neighbour indices of ``pred [..., P1, D]`` against ``cloud [..., P2, D]`` (leading dims broadcast).
 
     ``backend``: ``"compiled"`` (:mod:`ltsgns_pyro.nearest_kernel`, CPU float32/float64 only: one fused pass,
-    ~4× cheaper on one core), ``"torch"`` (blocked distance matrices, any device) or ``"auto"`` (compiled where
+    the cheaper one on the CPU), ``"torch"`` (blocked distance matrices, any device) or ``"auto"`` (compiled where
     it applies). Both give identical results.
 
     Args:

@@ -1,9 +1,9 @@
-"""Pick the element formulation from the cell width (SPEC §1): P1 triangles/tets or P2 (10-node) tets.
+"""Pick the element formulation from the cell width (docs/spec.md §1): P1 triangles/tets or P2 (10-node) tets.
 
 :func:`shared_element_model` returns one model per (mesh, material) from a small cache: a simulator builds
 the same reference model three times (geometry checks, lumped mass, and elasticity when ``E = 1, ν = 0``),
 and every tissue trajectory of a data set has the same mesh, so a generation worker builds the P2 reference
-data (``K₀``, gradients, ~45 ms CPU each) once per material instead of three times per trajectory.
+data (``K₀``, gradients) once per material instead of three times per trajectory.
 """
 
 from __future__ import annotations
