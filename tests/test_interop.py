@@ -226,7 +226,9 @@ def test_hand_built_reference_pickles_import_and_train(task, tmp_path):
         assert report.ignored_keys["test"] == []
     else:
         assert tr.prescribed_mask.sum() == 122 and tr.edges.shape == (1077, 2) and tr.faces.shape == (718, 3)
-        assert tr.collider_pos.shape == (9, 1, 3) and tr.youngs_modulus == 10e3
+        from ltsgns_pyro.scenes.tissue import tissue_youngs_modulus
+
+        assert tr.collider_pos.shape == (9, 1, 3) and tr.youngs_modulus == tissue_youngs_modulus(tr.poisson_ratio)
         assert report.ignored_keys["test"] == ["frame_rate", "grasping_position", "gripper_mesh_positions",
                                                "gripper_mesh_triangles"]
         assert report.unknown_keys["test"] == ["frame_rate"]

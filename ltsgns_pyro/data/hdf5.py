@@ -53,6 +53,10 @@ CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
 
+#: ``generator_version`` of files converted from data this code did not simulate (``ltsgns import``): accepted
+#: for every family, since no scene of ours is claimed to have made them
+IMPORTED_VERSION = "imported"
+
 class DatasetError(ValueError):
     """A data file is missing, truncated, foreign, of another schema version, or inconsistent."""
 
@@ -262,7 +266,8 @@ class TrajectoryFile:
                 f"no prescribed-node mask and its scenes cannot be rebuilt by this code ({self.task} "
                 f"generator_version {fam.generator_version}); regenerate the data with `ltsgns generate`"
             )
-        if fam.accepted_versions is not None and stored not in (fam.generator_version, *fam.accepted_versions):
+        accepted = (fam.generator_version, IMPORTED_VERSION, *(fam.accepted_versions or ()))
+        if fam.accepted_versions is not None and stored not in accepted:  # imported data is no scene of ours
             raise DatasetError(
                 f"{self.path}: {self.task} data of generator_version {stored}, but this code generates "
                 f"{self.task} generator_version {fam.generator_version} (another scene); regenerate the data "

@@ -21,7 +21,7 @@ import h5py
 import numpy as np
 
 from ltsgns_pyro.data.hdf5 import (
-    GENERATOR_VERSION,
+    IMPORTED_VERSION,
     DatasetError,
     Normalization,
     TrajectoryFile,
@@ -45,7 +45,6 @@ NU_KEY = "poisson_ratio"
 #: parameters, file attributes), so that a round trip restores it; the reference loaders ignore the key
 META_KEY = "ltsgns"
 SOURCE_FORMAT = "reference-pickle"
-IMPORTED_VERSION = "imported"  # generator_version of files converted from data this code did not generate
 
 
 class InteropError(ValueError):
@@ -652,7 +651,7 @@ def export_pickles(
         if f.task != task:
             raise ValueError(f"{f.path}: a {f.task!r} file where a {task!r} one is expected")
         file_meta = {"base_seed": int(f.attrs["base_seed"]), "nu_mode": str(f.attrs["nu_mode"]),
-                     "generator_version": str(f.attrs.get("generator_version", GENERATOR_VERSION)),
+                     "generator_version": str(f.attrs.get("generator_version", family(task).generator_version)),
                      "rejected_seeds": [int(s) for s in np.asarray(f.attrs.get("rejected_seeds", [])).ravel()]}
         items = []
         with h5py.File(f.path, "r") as h:
