@@ -1,5 +1,5 @@
 """Benchmark: accuracy against time per task on a trained plate model — SEMTRUX, Pyro SVI and NUTS, beside MGN,
-MGN(M) and the FEM (issue 12; SPEC §6–8).
+MGN(M) and the FEM (docs/spec.md §6–8).
 
 On the first ``B`` test trajectories (one batch, so the task plate scales nothing), at each context size C
 (default 5 and 10, mesh context), every inference method fits the B task posteriors of the trained model

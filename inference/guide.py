@@ -1,4 +1,4 @@
-r"""``GMMGuide``: a per-task Gaussian-mixture guide for one latent site, updated by SEMTRUX (SPEC §6).
+r"""``GMMGuide``: a per-task Gaussian-mixture guide for one latent site, updated by SEMTRUX (docs/spec.md §6).
 
 For a Pyro model whose latent site (default ``"z"``) is a vector per task,
 
@@ -109,8 +109,8 @@ class GMMGuide(PyroModule):
         config: :class:`SemtruxConfig` (``num_components`` K and ``dim`` d are taken from it).
         seed: seed of the per-task random streams (initialisation and SEMTRUX samples).
         sample_dim: plate dim used for the S samples per task during updates (the task plate is -1).
-        init_mean_std: initial means ~ N(0, init_mean_std² I) (SPEC: 1, the standard-normal prior).
-        init_cov_scale: initial covariances init_cov_scale · I (SPEC: 1).
+        init_mean_std: initial means ~ N(0, init_mean_std² I) (docs/spec.md: 1, the standard-normal prior).
+        init_cov_scale: initial covariances init_cov_scale · I (docs/spec.md: 1).
     """
 
     def __init__(

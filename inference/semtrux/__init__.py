@@ -1,4 +1,4 @@
-"""SEMTRUX (Arenz et al. 2023) as small swappable modules, batched over [tasks, components] (SPEC §6)."""
+"""SEMTRUX (Arenz et al. 2023) as small swappable modules, batched over [tasks, components] (docs/spec.md §6)."""
 
 from .algorithm import IterationInfo, NonFiniteTargetError, SemtruxState, nonfinite_summary, run_semtrux, semtrux_step
 from .component_update import TrustRegionResult, trust_region_update

@@ -1,4 +1,4 @@
-r"""One SEMTRUX iteration and the iteration loop, batched over [tasks, components] (SPEC §6).
+r"""One SEMTRUX iteration and the iteration loop, batched over [tasks, components] (docs/spec.md §6).
 
 Order within an iteration (a loop over *iterations* only, never over tasks):
 

@@ -1,4 +1,4 @@
-r"""Step 4 of SEMTRUX: the KL trust-region component update (SPEC §6), batched over [tasks, components].
+r"""Step 4 of SEMTRUX: the KL trust-region component update (docs/spec.md §6), batched over [tasks, components].
 
 With the quadratic reward model :math:`\delta(z)\approx -\tfrac12 z^\top R z + r^\top z` (which already
 contains :math:`-\log q`), maximising :math:`\mathbb E_{q'}[\delta]` subject to

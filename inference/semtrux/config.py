@@ -1,4 +1,4 @@
-"""Typed SEMTRUX configuration with the paper's defaults and named gmmvi-style variants (SPEC §6)."""
+"""Typed SEMTRUX configuration with the paper's defaults and named gmmvi-style variants (docs/spec.md §6)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-r"""Closed-form KL of the trust-region candidate as a function of η, and a Newton search on log η (SPEC §6).
+r"""Closed-form KL of the trust-region candidate as a function of η, and a Newton search on log η (docs/spec.md §6).
 
 For a component :math:`\mathcal N(\mu, \Sigma)`, :math:`\Sigma = LL^\top`, and the quadratic reward model
 ``R, r`` (gradient part :math:`g = r - R\mu`), the candidate of :mod:`.component_update` is

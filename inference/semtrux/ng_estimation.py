@@ -1,4 +1,4 @@
-r"""Steps 2–3 of SEMTRUX: δ with the mixture q and Stein natural-gradient estimates (SPEC §6).
+r"""Steps 2–3 of SEMTRUX: δ with the mixture q and Stein natural-gradient estimates (docs/spec.md §6).
 
 .. math::
 

@@ -1,4 +1,4 @@
-r"""Step 1 of SEMTRUX: sample selection (SPEC §6).
+r"""Step 1 of SEMTRUX: sample selection (docs/spec.md §6).
 
 Every iteration draws :math:`N_c` fresh samples from each component, :math:`z = \mu_k + L_k\epsilon`,
 with :math:`\epsilon` from the per-task counter-based stream (:mod:`inference.rng`), so a task's samples

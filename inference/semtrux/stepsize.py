@@ -1,4 +1,4 @@
-r"""Step 5 of SEMTRUX: the KL bound ε per component (SPEC §6).
+r"""Step 5 of SEMTRUX: the KL bound ε per component (docs/spec.md §6).
 
 Improvement-based adaptation: if the component's reward :math:`\mathbb E_{\mathcal N_k}[\delta]` is larger
 than at the previous iteration, :math:`\varepsilon \leftarrow 1.15\,\varepsilon`, otherwise

@@ -1,4 +1,4 @@
-r"""Step 6 of SEMTRUX: the component-weight update (SPEC §6).
+r"""Step 6 of SEMTRUX: the component-weight update (docs/spec.md §6).
 
 .. math::
 

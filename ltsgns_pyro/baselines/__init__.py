@@ -1,4 +1,4 @@
-"""Baselines of SPEC §7: MGN, MGN(M) (step models with autoregressive rollouts) and MGN(MP) (LTS-GNS, z ≡ 0).
+"""Baselines of docs/spec.md §7: MGN, MGN(M) (step models with autoregressive rollouts) and MGN(MP) (LTS-GNS, z ≡ 0).
 
 * :class:`MeshStepModel` + :class:`MGNConfig` — the MGN step model (``use_material=True``: MGN(M))
 * :func:`rollout` — T autoregressive steps from the anchor, batched, graph rebuilt with torch ops

@@ -1,4 +1,4 @@
-"""Typed, frozen configuration of the baselines and their named presets (SPEC §7; paper App. Table).
+"""Typed, frozen configuration of the baselines and their named presets (docs/spec.md §7; paper App. Table).
 
 A preset is ``"{method}-{task}-{size}"`` with method ``mgn | mgn-m | mgn-mp``, task a registered family
 (``ltsgns_pyro.families``: ``plate | tissue``) and size:
@@ -10,7 +10,7 @@ A preset is ``"{method}-{task}-{size}"`` with method ``mgn | mgn-m | mgn-mp``, t
   one-step pairs (MGN) and 16 / 32 whole-future tasks (MGN(MP), plate / tissue). MGN normalisers freeze
   after 10⁶ updates (MeshGraphNets' default).
 * ``cpu``: the paper's network under the same wall-time budget for every method on a 2-core CPU
-  (``max_wall_s`` 30 min plate, 60 min tissue, the LTS-GNS ``*-cpu`` targets of issue 10); normalisers
+  (``max_wall_s`` 30 min plate, 60 min tissue, the budgets of the LTS-GNS ``*-cpu`` presets); normalisers
   freeze after 1000 updates.
 * ``tiny``: a seconds-long smoke run (latent 32, 2 blocks, 60 steps).
 """

@@ -1,7 +1,7 @@
 """The MeshGraphNets core: encode, process, decode (Pfaff et al. 2021; DeepMind's ``core_model`` layout).
 
 Encoder and processor are the project's :class:`~ltsgns_pyro.nn.MessagePassingNetwork` (embeddings and
-``num_blocks`` blocks with separate weights, ``repeats = 1`` for MGN, SPEC §4); the decoder is an MLP on
+``num_blocks`` blocks with separate weights, ``repeats = 1`` for MGN, docs/spec.md §4); the decoder is an MLP on
 every node latent. The core knows nothing about meshes, features or normalisation: that is the job of
 the domain model (:mod:`ltsgns_pyro.baselines.mesh_model`).
 """
@@ -25,7 +25,7 @@ class EncodeProcessDecode(nn.Module):
         out_dim: outputs per node (D for a velocity).
         latent: latent size H (128).
         num_blocks: message-passing blocks with separate weights (5).
-        repeats: applications of each block with shared weights (1 for MGN, SPEC §4).
+        repeats: applications of each block with shared weights (1 for MGN, docs/spec.md §4).
         decoder_hidden, decoder_layers: width and hidden layers of the decoder MLP.
     """
 

@@ -1,10 +1,10 @@
-"""MeshGraphNet step model for deformable meshes pushed by a kinematic object (SPEC §7 baselines; Pfaff
+"""MeshGraphNet step model for deformable meshes pushed by a kinematic object (docs/spec.md §7 baselines; Pfaff
 et al. 2021, as the LTS-GNS paper ran it: §5 "Baselines").
 
 The domain model around the generic core (:class:`~ltsgns_pyro.baselines.core.EncodeProcessDecode`), as
 DeepMind's ``cloth_model`` is around ``core_model``:
 
-* **Graph** (SPEC §3) of the *current* state, rebuilt every step with torch ops
+* **Graph** (docs/spec.md §3) of the *current* state, rebuilt every step with torch ops
   (:class:`~ltsgns_pyro.graph.BatchGraphBuilder`): mesh edges with mesh-space (frame-0) *and* world-space
   (current) relative positions and norms; collider–collider edges (plate); kinematic↔mesh edges within
   the task's radius (0.3 plate, 0.2 tissue, at most 100 per kinematic node) from the current positions.
@@ -138,7 +138,8 @@ class MeshStepModel(nn.Module):
     def for_task(
         cls, task: str, dim: int, edges: np.ndarray, collider_faces: np.ndarray | None, config: MGNConfig | None = None
     ) -> MeshStepModel:
-        """The task's graph spec (SPEC §3 radius, collider edges) with world-space edge features, and its ν range."""
+        """The task's graph spec (docs/spec.md §3 radius, collider edges) with world-space edge features, and its ν
+        range."""
         spec = GraphSpec.for_task(task, dim, world_edges=True)
         return cls(spec, edges, collider_faces, config, nu_range=family(task).nu_range)
 

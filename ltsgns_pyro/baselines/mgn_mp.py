@@ -1,4 +1,4 @@
-"""MGN(MP): the LTS-GNS model with the task latent fixed at z ≡ 0 and no inference (SPEC §7; paper §5:
+"""MGN(MP): the LTS-GNS model with the task latent fixed at z ≡ 0 and no inference (docs/spec.md §7; paper §5:
 "MGN(MP) ... directly predicts the full trajectory", hence no input noise).
 
 Nothing is duplicated: the model is :class:`~ltsgns_pyro.model.LTSGNS` (MPN encoder, node decoder,

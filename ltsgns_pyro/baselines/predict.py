@@ -1,4 +1,4 @@
-"""Full-trajectory predictions of a trained baseline, the interface evaluation uses (SPEC §7).
+"""Full-trajectory predictions of a trained baseline, the interface evaluation uses (docs/spec.md §7).
 
 :class:`BaselinePredictor` turns any of the three baselines into ``predict(trajectories) -> [B, T+1, N, D]``
 (frame 0 is the anchor state, anchor 0): MGN and MGN(M) by an autoregressive :func:`rollout` (MGN(M) reads
@@ -58,7 +58,7 @@ class BaselinePredictor:
 
 def rollout_metrics(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, torch.Tensor]:
     """Per trajectory ``[B]``: ``rollout_mse`` over frames 1..T (frame 0, the given state, excluded) and
-    ``last_mse`` at frame T; MSE = mean over nodes and coordinates of mesh nodes (SPEC §7)."""
+    ``last_mse`` at frame T; MSE = mean over nodes and coordinates of mesh nodes (docs/spec.md §7)."""
     if pred.shape != truth.shape or pred.dim() != 4:
         raise ValueError(
             f"rollout_metrics: pred {tuple(pred.shape)} and truth {tuple(truth.shape)} must both be [B, T+1, N, D]"

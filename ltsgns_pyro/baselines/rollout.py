@@ -1,4 +1,4 @@
-"""Autoregressive MGN rollouts (SPEC §7): ``T`` steps from the anchor state, batched over trajectories.
+"""Autoregressive MGN rollouts (docs/spec.md §7): ``T`` steps from the anchor state, batched over trajectories.
 
 Every step rebuilds the graph from the *predicted* mesh positions with torch ops only (no NumPy round
 trip) and moves the kinematic object along its recorded path; prescribed mesh nodes

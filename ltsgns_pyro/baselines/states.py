@@ -1,4 +1,4 @@
-"""Trajectories as stacked tensors and the one-step states MGN reads (SPEC §7 baselines).
+"""Trajectories as stacked tensors and the one-step states MGN reads (docs/spec.md §7 baselines).
 
 :class:`TrajectoryTensors` stacks ``B`` trajectories of one task family (same mesh topology and length)
 into tensors; :meth:`TrajectoryTensors.state` cuts the :class:`MeshState` at any (trajectory, frame)

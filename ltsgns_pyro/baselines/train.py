@@ -1,4 +1,4 @@
-"""Training loop of the baselines (SPEC §7): MGN / MGN(M) on one-step pairs, MGN(MP) on whole futures.
+"""Training loop of the baselines (docs/spec.md §7): MGN / MGN(M) on one-step pairs, MGN(MP) on whole futures.
 
 * MGN, MGN(M): each optimiser step draws ``batch_size`` (trajectory, frame) pairs uniformly, adds the
   training noise with the target correction of :func:`~ltsgns_pyro.baselines.mesh_model.noisy_training_pair`

@@ -1,4 +1,4 @@
-"""Data-set generation: seeded trajectories for the train/val/test splits of one task (SPEC §1–2).
+"""Data-set generation: seeded trajectories for the train/val/test splits of one task (docs/spec.md §1–2).
 
 Every trajectory's seed is derived from ``(base_seed, split, index, attempt)`` with the project's one seeding
 scheme (:func:`ltsgns_pyro.seeding.stream_seed`, stream ``TRAJECTORY``) and stored with it, so any
@@ -91,7 +91,7 @@ def generate_dataset(
     A draw that the simulator rejects (an element inverts: ``SimulationError``) is never stored; it is
     replaced by the next derived seed (``trajectory_seed(..., attempt)``), the stored seed regenerates the
     stored trajectory, and the rejected seeds are listed in the file's ``rejected_seeds`` attribute.
-    ``substeps`` overrides the task's sub-steps per frame (default: chosen by accuracy, SPEC §1); every
+    ``substeps`` overrides the task's sub-steps per frame (default: chosen by accuracy, docs/spec.md §1); every
     trajectory records its sub-step count in its ``substeps`` attribute.
 
     ``shard=(I, N)`` generates only shard ``I`` of ``N`` (0-based) and writes shard files instead (world

@@ -1,4 +1,4 @@
-"""HDF5 storage of trajectories (SPEC §2): one file per task and split, atomic writes, strict reads.
+"""HDF5 storage of trajectories (docs/spec.md §2): one file per task and split, atomic writes, strict reads.
 
 File layout (``schema_version`` 2)::
 
@@ -46,9 +46,8 @@ from ltsgns_pyro.scenes.trajectory import Trajectory
 FORMAT = "ltsgns-pyro"
 SCHEMA_VERSION = 2  # 2: /traj_*/prescribed (prescribed-node mask)
 READABLE_SCHEMAS = (1, 2)
-# The generator version is per family (``TaskFamily.generator_version``, ``families.py``): until version 6 one
-# version covered both families (2: trajectory seeds from inference.rng.derive_seed; 3: converged contact, P2
-# tissue; 4-6: tissue solver speed-ups with positions within the CG tolerance); tissue 7 is the well-posed flap.
+# The generator version is per family (``TaskFamily.generator_version``, ``families.py``); what each version
+# changed is listed in CHANGELOG.md.
 CHUNK_BYTES = 256 * 1024  # target size of one HDF5 chunk
 _REQUIRED = ("mesh_pos", "faces", "edges", "poisson_ratio", "youngs_modulus", "seed")
 
@@ -73,7 +72,7 @@ def check_family(tr: Trajectory, task: str) -> None:
 
 @dataclass(frozen=True)
 class Normalization:
-    """Isotropic map of world positions into [-1, 1]: ``x_n = (x - center) / scale`` (SPEC §2)."""
+    """Isotropic map of world positions into [-1, 1]: ``x_n = (x - center) / scale`` (docs/spec.md §2)."""
 
     center: np.ndarray
     scale: float

@@ -1,4 +1,4 @@
-"""Evaluation (SPEC §7): predictors, trajectory metrics, eval.csv/eval.json and figures."""
+"""Evaluation (docs/spec.md §7): predictors, trajectory metrics, eval.csv/eval.json and figures."""
 
 from ltsgns_pyro.evaluate.baseline_predictor import BaselineTaskPredictor
 from ltsgns_pyro.evaluate.evaluation import EvalResult, evaluate, read_rows, write_results

@@ -1,4 +1,4 @@
-"""The baselines as evaluation :class:`~ltsgns_pyro.evaluate.predictor.Predictor` s (SPEC §7): one code path.
+"""The baselines as evaluation :class:`~ltsgns_pyro.evaluate.predictor.Predictor` s (docs/spec.md §7): one code path.
 
 :class:`BaselineTaskPredictor` wraps a trained baseline (:class:`~ltsgns_pyro.baselines.TrainResult`) for
 :func:`~ltsgns_pyro.evaluate.evaluate`: for a test batch (anchor 0) it predicts the batch's trajectories with

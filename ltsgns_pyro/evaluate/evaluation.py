@@ -1,4 +1,4 @@
-"""Evaluation of predictors on test tasks (SPEC §7): per trajectory (anchor 0) and context size C.
+"""Evaluation of predictors on test tasks (docs/spec.md §7): per trajectory (anchor 0) and context size C.
 
 For every predictor and C, every test trajectory is one task with C context frames (mesh states or point
 clouds, drawn with a seed per trajectory and C); the predictor is given the batch without the truth

@@ -1,6 +1,6 @@
-"""Trajectory metrics on mesh nodes in normalised coordinates (SPEC §7).
+"""Trajectory metrics on mesh nodes in normalised coordinates (docs/spec.md §7).
 
-MSE is the mean over steps, nodes and coordinates, over **all mesh nodes** ("mesh nodes only", SPEC §7:
+MSE is the mean over steps, nodes and coordinates, over **all mesh nodes** ("mesh nodes only", docs/spec.md §7:
 collider/gripper nodes are not mesh nodes), prescribed nodes included: every method gets the boundary
 condition (:func:`~ltsgns_pyro.tasks.apply_prescribed`), so they contribute an exact 0 for every method.
 Rollout MSE averages the predicted steps 1..T: the anchor step t = 0 is **excluded** (it is the given initial

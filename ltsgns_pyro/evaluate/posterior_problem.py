@@ -1,4 +1,4 @@
-"""A batch of test tasks as the inference problem of :func:`inference.compare` (SPEC §6–7).
+"""A batch of test tasks as the inference problem of :func:`inference.compare` (docs/spec.md §6–7).
 
 The comparison of inference schemes on the trained model (SEMTRUX, Pyro SVI guides, NUTS) needs three
 things from the LTS-GNS side, all here so the benchmark and the notebook share them:

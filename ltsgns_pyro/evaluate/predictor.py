@@ -3,7 +3,7 @@
 Everything :func:`~ltsgns_pyro.evaluate.evaluation.evaluate` knows about a method is the :class:`Predictor`
 protocol, so baselines (MGN, MGN(M), MGN(MP)) plug in by implementing ``__call__(batch, num_samples)``.
 
-* :class:`LTSGNSPredictor` — test-time inference (SPEC §6–7): fresh guide rows from the prior, ``iters``
+* :class:`LTSGNSPredictor` — test-time inference (docs/spec.md §6–7): fresh guide rows from the prior, ``iters``
   SEMTRUX iterations with σ on the C context frames through the model's fast target, then the trajectory
   from one z ~ q (the reference protocol), the posterior-predictive mean over S samples, and latent predictive
   draws ``ŷ(z)`` with the noise σ of the full predictive ``ŷ(z) + σ·ε`` for the spread and the calibration.

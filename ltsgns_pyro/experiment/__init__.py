@@ -1,5 +1,6 @@
-"""Experiment grids (SPEC §0 top layer): (method, seed, context type) runs from one TOML file, resumable,
-with ``results.csv``, ``summary.md`` (the paper's claims, SPEC §8) and the figures of the paper's Figures 3–4."""
+"""Experiment grids (docs/spec.md §0 top layer): (method, seed, context type) runs from one TOML file, resumable,
+with ``results.csv``, ``summary.md`` (the paper's claims, docs/spec.md §8) and the figures of the paper's
+Figures 3–4; grids with a ``[protocol]`` table run the claims protocol (:mod:`.protocol`, docs/claims_protocol.md)."""
 
 from ltsgns_pyro.experiment.config import (
     BaselineSpec,

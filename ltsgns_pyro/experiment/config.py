@@ -1,4 +1,4 @@
-"""Experiment grids (SPEC §0 top layer, §7, §8): one frozen typed config read from one TOML file.
+"""Experiment grids (docs/spec.md §0 top layer, §7, §8): one frozen typed config read from one TOML file.
 
 A file looks like::
 
@@ -175,7 +175,7 @@ class ProtocolSpec:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """A grid of (method, seed, context type) runs (SPEC §7: mean ± std over seeds, C ∈ contexts).
+    """A grid of (method, seed, context type) runs (docs/spec.md §7: mean ± std over seeds, C ∈ contexts).
 
     Attributes:
         task: ``"plate"`` or ``"tissue"``.

@@ -1,4 +1,4 @@
-"""Qualitative frames of an experiment (issue 12, the paper's Figures 5–6 in spirit): the last step of one test
+"""Qualitative frames of an experiment (the paper's Figures 5–6 in spirit): the last step of one test
 trajectory as predicted by every finished run of one seed (LTS-GNS with mesh and point-cloud context at one C,
 MGN, MGN(M), MGN(MP)), each drawn over the ground truth.
 

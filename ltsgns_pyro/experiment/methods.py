@@ -3,7 +3,7 @@
 :func:`run_method` is the single entry point the grid calls; a method is an entry of :data:`RUNNERS`
 ``name -> (cell, data_dir, run_dir, progress) -> rows``. LTS-GNS goes through :func:`ltsgns_pyro.train.train`
 and :func:`~ltsgns_pyro.train.evaluation.evaluate_run`; the baselines through the Python API of
-:mod:`ltsgns_pyro.baselines` (``train_baseline`` + ``BaselinePredictor``; the same metrics, SPEC §7).
+:mod:`ltsgns_pyro.baselines` (``train_baseline`` + ``BaselinePredictor``; the same metrics, docs/spec.md §7).
 """
 
 from __future__ import annotations

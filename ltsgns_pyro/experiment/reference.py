@@ -1,4 +1,4 @@
-"""The paper's reference numbers (SPEC §8; SOFA data, so compare orderings and ratios, not absolute values).
+"""The paper's reference numbers (docs/spec.md §8; SOFA data, so compare orderings and ratios, not absolute values).
 
 Keys: ``(task, method, context_type, C, metric)``; baselines have context type ``"none"`` and ``C = 0``.
 """

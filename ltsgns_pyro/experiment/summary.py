@@ -1,4 +1,4 @@
-"""``summary.md`` and figures of an experiment (SPEC §8; the paper's Figures 3–4).
+"""``summary.md`` and figures of an experiment (docs/spec.md §8; the paper's Figures 3–4).
 
 Statistics are mean ± std (sample std, ``ddof = 1``; 0 for one seed) over seeds of the per-run means over test
 trajectories. Each of the paper's four claims is stated as holds / does not hold with the measured ratio beside
@@ -46,7 +46,8 @@ def _ratio(a: float | None, b: float | None) -> str:
 
 
 def claims(stats: dict, task: str, metric: str = "rollout_mse") -> list[tuple[str, str, str, str]]:
-    """The four claims of SPEC §8: ``(claim, verdict, measured ratio, paper ratio)``; ratio > 1 favours the claim."""
+    """The four claims of docs/spec.md §8: ``(claim, verdict, measured ratio, paper ratio)``; ratio > 1 favours
+    the claim."""
     mesh = sorted(c for (m, t, c, k) in stats if m == "ltsgns" and t == "mesh" and k == metric)
     pc = sorted(c for (m, t, c, k) in stats if m == "ltsgns" and t == "pointcloud" and k == metric)
     lts = {c: _mean(stats, ("ltsgns", "mesh", c, metric)) for c in mesh}
@@ -163,7 +164,7 @@ def write_summary(results: str | os.PathLike, out_dir: str | os.PathLike, task: 
         figs = [*figs, *([path] if path is not None else [])]
     lines = [f"# Experiment summary ({task})", "",
              "Mesh-node MSE in normalised coordinates, frames 1..T (t = 0 excluded); mean ± std over seeds (n). "
-             "Paper values (SPEC §8) are on SOFA data: compare orderings and ratios, not absolute values.", ""]
+             "Paper values (docs/spec.md §8) are on SOFA data: compare orderings and ratios, not absolute values.", ""]
     for metric in ("rollout_mse", "last_step_mse"):
         lines += [f"## {metric}", "", "| method | context | C | measured | paper |", "|---|---|---|---|---|"]
         for key in sorted(k for k in stats if k[3] == metric):

@@ -1,6 +1,6 @@
-"""Tissue Manipulation task: a gripped tissue flap under gravity (SPEC §1).
+"""Tissue Manipulation task: a gripped tissue flap under gravity (docs/spec.md §1).
 
-Design (documented choices where SPEC §1 leaves room; ``docs/tasks.md`` has the measurements):
+Design (documented choices where docs/spec.md §1 leaves room; ``docs/tasks.md`` has the measurements):
 
 * Simulated body: a structured slab of 9 × 9 × 2 hexahedral cells split into 972 quadratic (10-node)
   Kuhn tetrahedra with mean-dilatation volumetric term (``quadratic.py``): 19 × 19 × 5 nodes (1805), two
@@ -84,7 +84,7 @@ def tissue_youngs_modulus(nu: float) -> float:
 
 def build_tissue_scene(seed: int, nu: str | float = "discrete", substeps: int | None = None, *,
                        rest_perturbation: float = 0.0) -> tuple[Scene, dict]:
-    """The tissue :class:`Scene` for ``seed`` and its scalar parameters (SPEC §1, Tissue Manipulation).
+    """The tissue :class:`Scene` for ``seed`` and its scalar parameters (docs/spec.md §1, Tissue Manipulation).
 
     ``rest_perturbation``: offsets of the rest element corners, uniform in ``±rest_perturbation × WIDTH`` per
     coordinate from a stream derived from ``seed`` (mid-edge nodes follow: straight elements); 0: none.
@@ -169,7 +169,7 @@ def settled_simulator(scene: Scene, gripper_column: int, solver_rtol: float | No
                       settle_tol: float = SETTLE_TOL) -> Simulator:
     """A :class:`Simulator` of ``scene`` (built by :func:`build_tissue_scene`) at its quasi-static frame 0
     (``settle`` to ``settle_tol``), the settled positions taken from the process's cache when a scene with the
-    same gripped column and material was settled before (SPEC §1, Tissue Manipulation; see the module
+    same gripped column and material was settled before (docs/spec.md §1, Tissue Manipulation; see the module
     docstring). ``solver_rtol``: the CG tolerance of the simulator's linear solves (``None``: the default)."""
     sim = Simulator(scene)
     if solver_rtol is not None:
@@ -192,7 +192,7 @@ def generate_tissue(seed: int, nu: str | float = "discrete", substeps: int | Non
                    solver_rtol: float | None = None, settle_tol: float = SETTLE_TOL) -> Trajectory:
     """Simulate one Tissue Manipulation trajectory (100 steps after the initial state), deterministic in seed.
 
-    ``substeps`` overrides the sub-steps per frame (default: ``MIN_SUBSTEPS``, chosen by accuracy, SPEC §1);
+    ``substeps`` overrides the sub-steps per frame (default: ``MIN_SUBSTEPS``, chosen by accuracy, docs/spec.md §1);
     ``num_steps`` shortens the recording (refinement studies). ``rest_perturbation``, ``solver_rtol`` and
     ``settle_tol`` vary the rest shape and the tolerances for well-posedness studies
     (:func:`build_tissue_scene`, :func:`settled_simulator`); the defaults give the data set's trajectory.
