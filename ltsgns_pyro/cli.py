@@ -176,7 +176,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     out = evaluate_run(
         args.run, args.data, split=args.split, contexts=contexts, context_type=args.context_type, iters=args.iters,
         samples=args.samples, out_dir=args.out, progress=not args.quiet, method=args.method,
-        prediction_dtype=args.prediction_dtype,
+        prediction_dtype=args.prediction_dtype, start=args.start, stop_rule=args.stop_rule,
     )
     for r in out.rows:
         print(
@@ -243,6 +243,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--prediction-dtype", default="float32", choices=["float32", "bfloat16"],
                    help="LTS-GNS prediction after inference with bfloat16 matrix products (torch.autocast; faster on "
                    "CPUs with AVX512_BF16 and on GPUs; inference stays float32)")
+    v.add_argument("--start", default=None, choices=["prior", "library"],
+                   help="LTS-GNS test-time inference from the prior or from the training posteriors (warm start; "
+                   "default: the config's, prior)")
+    v.add_argument("--stop-rule", default=None, choices=["none", "elbo", "mixture"],
+                   help="stop SEMTRUX early when the ELBO or the mixture stops moving; --iters is then an upper "
+                   "bound (default: the config's, none)")
     v.add_argument("--out", default=None, help="output folder (default RUN/eval_{split}_{context-type})")
     v.add_argument("--threads", type=int, default=None)
     v.add_argument("--quiet", action="store_true")

@@ -5,6 +5,7 @@ evaluation outputs and a reduced main job."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -340,3 +341,23 @@ def test_a_step_budget_stops_mid_epoch_and_grows_on_resume_to_the_same_run(data_
                 progress=False, log=lambda s: None)
     assert res.steps == 7
     _same(load_checkpoint(tmp_path / "ref" / "last.pt"), load_checkpoint(tmp_path / "run" / "last.pt"))
+
+
+def test_evaluate_with_the_warm_start_and_a_stopping_rule(data_dir, tmp_path):
+    out = tmp_path / "run"
+    train(replace(MICRO, train=replace(MICRO.train, epochs=1)), data_dir, out, progress=False, log=lambda s: None)
+    ev = tmp_path / "ev"
+    assert cli.main(["evaluate", str(out), "--data", str(data_dir), "--context", "2", "--iters", "12", "--quiet",
+                     "--threads", "1", "--start", "library", "--stop-rule", "elbo", "--out", str(ev)]) == 0
+    doc = json.loads((ev / "eval.json").read_text())
+    assert (doc["meta"]["start"], doc["meta"]["stop_rule"]) == ("library", "elbo")
+    row = next(r for r in doc["rows"] if r["method"] == "ltsgns")
+    assert math.isfinite(row["rollout_mse"]) and row["inference_s_per_task"] > 0
+    with pytest.raises(ValueError, match="start in"):
+        EvalConfig(start="nearest")
+    with pytest.raises(ValueError, match="stop_rule in"):
+        EvalConfig(stop_rule="never")
+    from ltsgns_pyro.train.loop import make_predictor
+
+    with pytest.raises(ValueError, match="training guide"):
+        make_predictor(None, 1, replace(MICRO, eval=replace(MICRO.eval, start="library")), 0)

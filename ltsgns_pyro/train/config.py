@@ -177,6 +177,11 @@ class EvalConfig:
         calibration_samples: draws for the predictive spread and the 90 % interval (199: nominal coverage
             exactly 0.9; fewer than 19 leave the coverage undefined, NaN).
         batch_size: test tasks per inference batch.
+        start: where test-time inference starts: ``"prior"`` (fresh mixtures from the prior) or ``"library"``
+            (the training posteriors that explain each task's context best, probed against the prior start and
+            falling back to it per task; docs/adaptation.md).
+        stop_rule, stop_window, stop_rel_tol: a SEMTRUX stopping rule (``"none"``, ``"elbo"``, ``"mixture"``) that
+            makes ``iters`` an upper bound, its window and relative tolerance (``inference.semtrux.stopping``).
     """
 
     iters: int = 100
@@ -187,6 +192,10 @@ class EvalConfig:
     samples: int = 1
     calibration_samples: int = 199
     batch_size: int = 16
+    start: str = "prior"
+    stop_rule: str = "none"
+    stop_window: int = 10
+    stop_rel_tol: float = 3e-3
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "contexts", tuple(int(c) for c in self.contexts))
@@ -201,6 +210,10 @@ class EvalConfig:
                 "samples >= 1": self.samples >= 1,
                 "calibration_samples >= 2": self.calibration_samples >= 2,
                 "batch_size >= 1": self.batch_size >= 1,
+                "start in {'prior', 'library'}": self.start in ("prior", "library"),
+                "stop_rule in {'none', 'elbo', 'mixture'}": self.stop_rule in ("none", "elbo", "mixture"),
+                "stop_window >= 2": self.stop_window >= 2,
+                "stop_rel_tol >= 0": self.stop_rel_tol >= 0,
             },
         )
 

@@ -40,8 +40,8 @@ from ltsgns_pyro.train.config import DataConfig, RunConfig
 from ltsgns_pyro.train.loop import load_run, make_predictor
 
 
-def _ltsgns(model: LTSGNS, tasks: TaskSet, cfg: RunConfig, seed: int) -> Predictor:
-    return make_predictor(model, len(tasks), cfg, seed)
+def _ltsgns(model: LTSGNS, tasks: TaskSet, cfg: RunConfig, seed: int, guide_state: dict | None = None) -> Predictor:
+    return make_predictor(model, len(tasks), cfg, seed, guide_state=guide_state)
 
 
 def _baseline(trained: BaselineTrainResult, tasks: TaskSet, cfg: RunConfig, seed: int) -> Predictor:
@@ -83,9 +83,12 @@ def evaluate_run(
     seed: int = 0,
     device: str = "cpu",
     prediction_dtype: str = "float32",
+    start: str | None = None,
+    stop_rule: str | None = None,
 ) -> EvalResult:
     """Evaluate ``run_dir``'s best checkpoint (a baseline run: its ``checkpoint.pt``) on ``DIR/{task}_{split}.h5``;
-    outputs in ``out_dir``. ``method`` defaults to the run's (``ltsgns`` or the baseline's); another is refused."""
+    outputs in ``out_dir``. ``method`` defaults to the run's (``ltsgns`` or the baseline's); another is refused.
+    ``start`` / ``stop_rule`` override the config's test-time start and stopping rule (LTS-GNS only)."""
     if method is not None and method not in METHODS:
         raise ValueError(f"--method: unknown method {method!r}; known: {sorted(METHODS)}")
     if prediction_dtype not in LTSGNSPredictor.PREDICTION_DTYPES:
@@ -112,12 +115,16 @@ def evaluate_run(
         contexts=tuple(contexts) if contexts is not None else e.contexts,
         iters=e.iters if iters is None else iters,
         samples=e.samples if samples is None else samples,
+        start=e.start if start is None else start,
+        stop_rule=e.stop_rule if stop_rule is None else stop_rule,
     )
     cfg = replace(cfg, eval=e)
     tasks = load_tasks(data_dir, cfg, split, context=context_type)
     if model is None:
         model = model_from_checkpoint(tasks, cfg, ck, device)
-    predictors = [METHODS[method](model, tasks, cfg, seed), NothingMovesPredictor()]
+    first = (_ltsgns(model, tasks, cfg, seed, guide_state=ck.get("guide")) if method == "ltsgns"
+             else METHODS[method](model, tasks, cfg, seed))
+    predictors = [first, NothingMovesPredictor()]
     if isinstance(predictors[0], LTSGNSPredictor):
         predictors[0].prediction_dtype = prediction_dtype
     n_batches = -(-len(tasks) // e.batch_size) * len(e.contexts) * len(predictors)
@@ -127,6 +134,7 @@ def evaluate_run(
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / f"eval_{split}_{context_type}"
     meta = {"run": str(run_dir), "data": str(data_dir), "split": split, "context_type": context_type,
             "iters": e.iters, "samples": e.samples, "checkpoint_step": step, "method": method,
+            "start": e.start, "stop_rule": e.stop_rule,
             "prediction_dtype": prediction_dtype,
             "kernels": {"linear": dense.effective_linear_backend(), "fused": fused.effective_fused_backend(),
                         "applies_to": "float32 CPU layers; other dtypes and devices use torch's own",

@@ -105,13 +105,26 @@ def make_guide(model: LTSGNS, num_tasks: int, cfg: RunConfig, seed: int) -> GMMG
     return GMMGuide(model, num_tasks=num_tasks, config=sc, seed=seed)
 
 
-def make_predictor(model: LTSGNS, num_tasks: int, cfg: RunConfig, seed: int, iters: int | None = None):
-    """The test-time LTS-GNS predictor of the config's eval section."""
+def make_predictor(model: LTSGNS, num_tasks: int, cfg: RunConfig, seed: int, iters: int | None = None,
+                   guide_state: dict | None = None):
+    """The test-time LTS-GNS predictor of the config's eval section (its start and stopping rule;
+    ``start = "library"`` needs the training guide's state, ``checkpoint["guide"]``)."""
+    from dataclasses import replace as _replace
+
+    from ltsgns_pyro.evaluate.predictor import training_library
+
     e = cfg.eval
     sc = semtrux_config(e.semtrux_variant, cfg.train.num_components, cfg.model.z_dim, e.samples_per_component, None)
+    if e.stop_rule != "none":
+        sc = _replace(sc, stop_rule=e.stop_rule, stop_window=e.stop_window, stop_rel_tol=e.stop_rel_tol)
+    library = None
+    if e.start == "library":
+        if guide_state is None:
+            raise ValueError("eval.start = 'library' needs the run's training guide (checkpoint['guide'])")
+        library = training_library(guide_state)
     return LTSGNSPredictor(
         model, num_tasks, sc, iters=e.iters if iters is None else iters, sigma=e.sigma,
-        calibration_samples=e.calibration_samples, seed=seed,
+        calibration_samples=e.calibration_samples, seed=seed, start=e.start, library=library,
     )
 
 
