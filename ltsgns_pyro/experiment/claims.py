@@ -190,6 +190,16 @@ def cells_to_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def _pyplot() -> Any:
+    """matplotlib's pyplot on the file-only Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def _save(fig: Any, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
@@ -203,11 +213,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 def figure_vs_context(data: dict[Series, Any], contexts: tuple[int, ...], task: str, out: Path) -> Path:
     """Rollout MSE against C (the paper's Figures 3-4) with 95 % intervals; baselines and references as bands."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.2))
     colors = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"])
     for ctx, label in (("mesh", "LTS-GNS (mesh)"), ("pointcloud", "LTS-GNS (point cloud)")):
@@ -239,11 +245,7 @@ def figure_vs_context(data: dict[Series, Any], contexts: tuple[int, ...], task: 
 
 def figure_learning_curves(cells: list[dict[str, Any]], seed: int, task: str, out: Path) -> Path | None:
     """Validation MSE against training CPU time, every method, one seed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     mains = [d for d in cells if d["phase"] == "main" and d["seed"] == seed]
     if not mains:
         return None
@@ -263,11 +265,7 @@ def figure_learning_curves(cells: list[dict[str, Any]], seed: int, task: str, ou
 
 def figure_budget(cells: list[dict[str, Any]], seed: int, task: str, c: int, out: Path) -> Path | None:
     """Test rollout MSE against the budget multiple (seed ``seed``): does the ordering survive more training?"""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     docs = [d for d in cells if d["phase"] == "main" and d["seed"] == seed and len(d.get("test", {})) > 1]
     if not docs:
         return None
